@@ -1,0 +1,66 @@
+# syncpose: every target below only calls the `syncpose` CLI (or pytest) inside the project venv.
+# `make annotate` and `make test` each do the whole set-up on a fresh machine via `make install`.
+
+PYTHON      ?= python3
+VENV        ?= .venv
+BIN         := $(VENV)/bin
+TORCH_PIN   ?= torch==2.13.0
+DATASET     ?= demo
+RUN_DIR     ?= runs/$(DATASET)
+ROOT        ?=
+STAGE       ?= ingest
+FORMAT      ?= tum
+ARGS        ?=
+STAMP       := $(VENV)/.installed
+
+ROOT_ARG    := $(if $(ROOT),--root $(ROOT),)
+
+.PHONY: install annotate stage export status evaluate test test-slow benchmark clean-venv help
+
+help:
+	@echo "make annotate [DATASET=demo|eth3d|tum|folder ROOT=PATH]   run the whole plan"
+	@echo "make stage STAGE=<stage> DATASET=<name>                    run one stage"
+	@echo "make export DATASET=<name> FORMAT=tum|colmap|nerfstudio|scannet"
+	@echo "make status DATASET=<name>    make test    make benchmark"
+
+install: $(STAMP)
+
+# System packages (open3d needs libusb), then torch first so no CUDA build is pulled, then the project.
+$(STAMP): pyproject.toml
+	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
+	  echo "installing libusb-1.0-0 (needed by open3d)"; \
+	  if [ "$$(id -u)" = "0" ]; then apt-get update -qq && apt-get install -y -qq libusb-1.0-0; \
+	  else sudo apt-get update -qq && sudo apt-get install -y -qq libusb-1.0-0; fi; \
+	fi
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q "$(TORCH_PIN)"
+	$(BIN)/python -m pip install -q -e '.[test,bench]'
+	touch $(STAMP)
+
+annotate: install
+	$(BIN)/syncpose annotate --dataset $(DATASET) $(ROOT_ARG) --run-dir $(RUN_DIR) $(ARGS)
+
+stage: install
+	$(BIN)/syncpose $(STAGE) --dataset $(DATASET) $(ROOT_ARG) --run-dir $(RUN_DIR) $(ARGS)
+
+export: install
+	$(BIN)/syncpose export --run-dir $(RUN_DIR) --format $(FORMAT) $(ARGS)
+
+evaluate: install
+	$(BIN)/syncpose evaluate --run-dir $(RUN_DIR) $(ARGS)
+
+status: install
+	$(BIN)/syncpose status --run-dir $(RUN_DIR)
+
+test: install
+	$(BIN)/python -m pytest -q $(ARGS)
+
+test-slow: install
+	$(BIN)/python -m pytest -q -m slow $(ARGS)
+
+benchmark: install
+	$(BIN)/python benchmarks/run_all.py $(ARGS)
+
+clean-venv:
+	rm -rf $(VENV)
