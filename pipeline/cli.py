@@ -1,0 +1,337 @@
+"""The ``syncpose`` command line: thin typer commands over the pipeline steps.
+
+Exit codes: 0 all units succeeded, 1 some unit failed (after all others finished), 2 bad usage or input.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from manifests import ManifestError
+from stages.common import InputError
+from stages.export import ExportFormat
+
+from . import __version__
+from .config import PRESETS, DatasetName, RunConfig
+from .context import RunContext
+from .layout import RunLayout
+from .logs import setup_logging
+from .runner import StageReport, remove_stale_temporaries, run_stage
+from .status import status_table
+from .steps import EvaluateStep, ExportStep, IngestStep
+from .steps.sources import GT, pose_labels, resolve_source
+
+log = logging.getLogger("syncpose.cli")
+
+app = typer.Typer(
+    name="syncpose",
+    no_args_is_help=True,
+    add_completion=False,
+    help="Annotate RGB-D video datasets with camera poses (SyncMatch), resumably, in batch.",
+)
+
+
+class StageName(str, enum.Enum):
+    """Stages of the annotate plan, in order (the pose-estimator stages join in a later release)."""
+
+    ingest = "ingest"
+    export = "export"
+    evaluate = "evaluate"
+
+
+class Source(str, enum.Enum):
+    poses = "poses"
+    gt = "gt"
+
+
+DatasetOpt = Annotated[Optional[DatasetName], typer.Option("--dataset", "-d", help="Dataset preset.")]
+RootOpt = Annotated[Optional[Path], typer.Option("--root", help="Folder holding the dataset's sequences (default: the preset's, e.g. data/eth3d).")]
+RunDirOpt = Annotated[Optional[Path], typer.Option("--run-dir", help="Run directory for manifests, artifacts, logs and config (default: runs/<dataset>).")]
+SequencesOpt = Annotated[Optional[str], typer.Option("--sequences", "-s", help="Comma-separated sequence names to restrict the run to.")]
+ForceOpt = Annotated[bool, typer.Option("--force", help="Re-run units even when nothing changed.")]
+DryRunOpt = Annotated[bool, typer.Option("--dry-run", help="Show what would run and what would be skipped; change nothing.")]
+VerboseOpt = Annotated[bool, typer.Option("--verbose", "-v", help="Log debug messages too.")]
+SeedOpt = Annotated[int, typer.Option("--seed", help="Seed for every random choice (same inputs and seed, same outputs).")]
+BaseUrlOpt = Annotated[Optional[str], typer.Option("--base-url", help="ETH3D SLAM base URL (for mirrors).")]
+FormatOpt = Annotated[ExportFormat, typer.Option("--format", "-f", help="Export format.")]
+SourceOpt = Annotated[Source, typer.Option("--source", help="Estimated poses of this run, or the dataset's ground truth.")]
+PosesOpt = Annotated[Optional[str], typer.Option("--poses", help="Poses label '<method>-pass<k>' (default: the newest in the run).")]
+
+
+def _split(names: str | None) -> list[str] | None:
+    if not names:
+        return None
+    parts = [n.strip() for n in names.split(",") if n.strip()]
+    return parts or None
+
+
+def _fail(message: str) -> typer.Exit:
+    log.error(message)
+    return typer.Exit(2)
+
+
+def _run_dir(dataset: DatasetName | None, run_dir: Path | None) -> Path:
+    if run_dir is not None:
+        return run_dir
+    if dataset is not None:
+        return Path("runs") / dataset.value
+    raise _fail("pass --run-dir (or --dataset, for the default runs/<dataset>)")
+
+
+def _new_config(dataset: DatasetName | None, root: Path | None, run_dir: Path | None, sequences: str | None,
+                seed: int, base_url: str | None) -> RunConfig:
+    """The configuration for a command that ingests: from the options, then the run's saved config."""
+    run_dir = _run_dir(dataset, run_dir)
+    saved: RunConfig | None = None
+    if RunLayout(run_dir).config.exists():
+        try:
+            saved = RunConfig.load(run_dir)
+        except (OSError, ValueError) as exc:
+            raise _fail(str(exc)) from exc
+    if dataset is None:
+        if saved is None:
+            raise _fail(f"{run_dir}: no saved run configuration; pass --dataset")
+        dataset = DatasetName(saved.dataset)
+    if saved is not None and saved.dataset != dataset.value:
+        raise _fail(f"{run_dir} holds a {saved.dataset!r} run; use another --run-dir for {dataset.value!r}")
+    preset = PRESETS[dataset]
+    if root is None:
+        if saved is not None:
+            root = Path(saved.root)
+        elif preset.default_root is not None:
+            root = Path(preset.default_root)
+        else:
+            raise _fail(f"the {dataset.value!r} preset has no default location: pass --root PATH")
+    config = RunConfig(dataset=dataset.value, root=str(root.resolve()), run_dir=str(run_dir),
+                       sequences=_split(sequences), seed=seed)
+    if saved is not None:
+        config.ingest, config.download, config.evaluate = saved.ingest, saved.download, saved.evaluate
+    if base_url:
+        config.download.base_url = base_url
+    return config
+
+
+def _existing_config(dataset: DatasetName | None, run_dir: Path | None, sequences: str | None) -> RunConfig:
+    run_dir = _run_dir(dataset, run_dir)
+    try:
+        config = RunConfig.load(run_dir)
+    except (OSError, ValueError) as exc:
+        raise _fail(str(exc)) from exc
+    config.sequences = _split(sequences)
+    return config
+
+
+def _start(config: RunConfig, verbose: bool, command: str) -> RunContext:
+    layout = config.layout
+    layout.root.mkdir(parents=True, exist_ok=True)
+    setup_logging(verbose, layout.logs)
+    removed = remove_stale_temporaries(layout)
+    if removed:
+        log.info("removed %d temporary files left by an interrupted run", removed)
+    log.info("syncpose %s %s: dataset %s, root %s, run dir %s", __version__, command, config.dataset, config.root, layout.root)
+    return RunContext(config)
+
+
+def _finish(reports: list[StageReport]) -> None:
+    failed = {unit: err for r in reports for unit, err in r.failed.items()}
+    for report in reports:
+        log.info("summary: %s", report.line())
+    if failed:
+        log.error("%d unit(s) failed:", len(failed))
+        for unit, err in failed.items():
+            log.error("  %s: %s", unit, err)
+        raise typer.Exit(1)
+
+
+def _guard(fn, *args, **kwargs):  # noqa: ANN001, ANN202 - tiny adapter turning input errors into exit 2
+    try:
+        return fn(*args, **kwargs)
+    except (InputError, ManifestError, FileNotFoundError) as exc:
+        raise _fail(str(exc)) from exc
+
+
+@app.command()
+def ingest(
+    dataset: DatasetOpt = None, root: RootOpt = None, run_dir: RunDirOpt = None, sequences: SequencesOpt = None,
+    force: ForceOpt = False, dry_run: DryRunOpt = False, seed: SeedOpt = 0, base_url: BaseUrlOpt = None,
+    verbose: VerboseOpt = False,
+) -> None:
+    """Read every sequence (downloading ETH3D or rendering the demo when missing) into manifests."""
+    config = _new_config(dataset, root, run_dir, sequences, seed, base_url)
+    ctx = _start(config, verbose, "ingest")
+    if not dry_run:
+        config.save()
+    _finish([_guard(run_stage, IngestStep(ctx), ctx.layout, force=force, dry_run=dry_run)])
+
+
+@app.command()
+def export(
+    run_dir: RunDirOpt = None, format: FormatOpt = ExportFormat.TUM, source: SourceOpt = Source.poses,
+    poses: PosesOpt = None, out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: <run-dir>/exports/<source>/<format>).")] = None,
+    dataset: DatasetOpt = None, sequences: SequencesOpt = None, force: ForceOpt = False, dry_run: DryRunOpt = False,
+    verbose: VerboseOpt = False,
+) -> None:
+    """Write poses as TUM (ETH3D submission), COLMAP, nerfstudio or ScanNet files."""
+    config = _existing_config(dataset, run_dir, sequences)
+    ctx = _start(config, verbose, "export")
+    pose_source = _guard(resolve_source, ctx, source.value, poses)
+    step = ExportStep(ctx, format, pose_source, out)
+    report = _guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run)
+    log.info("exported to %s", step.out_dir)
+    _finish([report])
+
+
+@app.command()
+def evaluate(
+    run_dir: RunDirOpt = None,
+    trajectory: Annotated[Optional[Path], typer.Option("--trajectory", "-t", help="A TUM trajectory file (any tool's), or a folder of <sequence>.txt files.")] = None,
+    sequence: Annotated[Optional[str], typer.Option("--sequence", help="Sequence a single --trajectory file belongs to (default: its file name, or the run's only sequence).")] = None,
+    label: Annotated[Optional[str], typer.Option("--label", help="Name for this estimate in reports (default: the poses label, or the trajectory's name).")] = None,
+    source: SourceOpt = Source.poses, poses: PosesOpt = None, dataset: DatasetOpt = None, sequences: SequencesOpt = None,
+    force: ForceOpt = False, dry_run: DryRunOpt = False, verbose: VerboseOpt = False,
+) -> None:
+    """Score estimates by ETH3D's rules (ATE RMSE after SE(3)/Sim(3) alignment, RPE, success, AUC)."""
+    config = _existing_config(dataset, run_dir, sequences)
+    ctx = _start(config, verbose, "evaluate")
+    if trajectory is not None:
+        files = _guard(_trajectory_files, ctx, trajectory, sequence)
+        step = EvaluateStep(ctx, trajectories=files, label=label or f"file-{trajectory.stem}")
+    else:
+        step = EvaluateStep(ctx, source=_guard(resolve_source, ctx, source.value, poses), label=label)
+    _finish([_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run)])
+
+
+def _trajectory_files(ctx: RunContext, trajectory: Path, sequence: str | None) -> dict[str, Path]:
+    if not trajectory.exists():
+        raise InputError(trajectory, "no such trajectory file or folder")
+    names = ctx.ingested_sequences()
+    if trajectory.is_dir():
+        files = {p.stem: p for p in sorted(trajectory.glob("*.txt")) if p.stem in names}
+        if not files:
+            raise InputError(trajectory, f"no <sequence>.txt file for any ingested sequence ({', '.join(names)})")
+        return files
+    if sequence is None:
+        if trajectory.stem in names:
+            sequence = trajectory.stem
+        elif len(names) == 1:
+            sequence = names[0]
+        else:
+            raise InputError(trajectory, f"cannot tell which sequence this is; pass --sequence (one of {', '.join(names)})")
+    return {sequence: trajectory}
+
+
+@app.command()
+def status(run_dir: RunDirOpt = None, dataset: DatasetOpt = None, verbose: VerboseOpt = False) -> None:
+    """Print a stage x sequence table: done / stale / failed (with reason) / pending."""
+    config = _existing_config(dataset, run_dir, None)
+    setup_logging(verbose)
+    from stages.common.progress import CONSOLE
+
+    CONSOLE.print(status_table(RunContext(config)))
+
+
+@app.command()
+def annotate(
+    dataset: DatasetOpt = DatasetName.demo, root: RootOpt = None, run_dir: RunDirOpt = None,
+    sequences: SequencesOpt = None,
+    from_stage: Annotated[StageName, typer.Option("--from", help="First stage to run.")] = StageName.ingest,
+    until_stage: Annotated[StageName, typer.Option("--until", help="Last stage to run.")] = StageName.evaluate,
+    formats: Annotated[str, typer.Option("--formats", help="Comma-separated export formats.")] = "tum,colmap,nerfstudio,scannet",
+    force: ForceOpt = False, dry_run: DryRunOpt = False, seed: SeedOpt = 0, base_url: BaseUrlOpt = None,
+    verbose: VerboseOpt = False,
+) -> None:
+    """Run the whole plan for a dataset: ingest, estimate poses, export, evaluate."""
+    order = list(StageName)
+    chosen = order[order.index(from_stage): order.index(until_stage) + 1]
+    if not chosen:
+        raise _fail(f"--from {from_stage.value} comes after --until {until_stage.value}")
+    try:
+        export_formats = [ExportFormat(f.strip()) for f in formats.split(",") if f.strip()]
+    except ValueError as exc:
+        raise _fail(f"--formats: {exc}") from exc
+    config = _new_config(dataset, root, run_dir, sequences, seed, base_url)
+    ctx = _start(config, verbose, "annotate")
+    if not dry_run:
+        config.save()
+    reports: list[StageReport] = []
+    if StageName.ingest in chosen:
+        reports.append(_guard(run_stage, IngestStep(ctx), ctx.layout, force=force, dry_run=dry_run))
+    log.warning("No pose estimator is installed yet: the SyncMatch stages (features, match, sync, finetune) "
+                "join this plan in a later release, so no poses are estimated. Ground truth can be "
+                "converted with `syncpose export --source gt`.")
+    labels = [label for label in pose_labels(ctx) if label != GT]
+    if not labels and any(s in chosen for s in (StageName.export, StageName.evaluate)):
+        log.info("Skipping export and evaluate: no estimated poses in %s", ctx.layout.manifests / "poses")
+    for label in labels:
+        pose_source = resolve_source(ctx, Source.poses.value, label)
+        if StageName.export in chosen:
+            for fmt in export_formats:
+                reports.append(_guard(run_stage, ExportStep(ctx, fmt, pose_source), ctx.layout, force=force, dry_run=dry_run))
+        if StageName.evaluate in chosen:
+            reports.append(_guard(run_stage, EvaluateStep(ctx, source=pose_source), ctx.layout, force=force, dry_run=dry_run))
+    _finish(reports)
+
+
+@app.command()
+def synth(
+    out: Annotated[Path, typer.Option("--out", help="Folder to write the sequences into (ETH3D SLAM layout).")],
+    suite: Annotated[bool, typer.Option("--suite", help="Write the difficulty suite: sequences per family, named by family.")] = False,
+    family: Annotated[str, typer.Option("--family", help="Family for a non-suite set (see --list-families).")] = "easy",
+    count: Annotated[int, typer.Option("--count", min=1, help="Number of sequences (non-suite), or per family with --suite.")] = 1,
+    frames: Annotated[Optional[int], typer.Option("--frames", min=2, help="Frames per sequence (default: the family's).")] = None,
+    width: Annotated[Optional[int], typer.Option("--width", min=16, help="Image width (default 640).")] = None,
+    height: Annotated[Optional[int], typer.Option("--height", min=16, help="Image height (default 480).")] = None,
+    fps: Annotated[Optional[float], typer.Option("--fps", min=1.0, help="Frame rate (default: the family's).")] = None,
+    seed: SeedOpt = 0,
+    prefix: Annotated[Optional[str], typer.Option("--prefix", help="Name prefix for a non-suite set (default: the family).")] = None,
+    list_families: Annotated[bool, typer.Option("--list-families", help="Print the families and exit.")] = False,
+    verbose: VerboseOpt = False,
+) -> None:
+    """Render synthetic RGB-D sequences with exact ground truth (the demo data and the difficulty suite)."""
+    from stages.synth import FAMILIES, family_config, write_sequences, write_suite
+
+    setup_logging(verbose, out / ".logs")
+    if list_families:
+        typer.echo("\n".join(FAMILIES))
+        return
+    if suite:
+        paths = write_suite(out, seed=seed, per_family=count, num_frames=frames, width=width, height=height)
+    else:
+        if family not in FAMILIES:
+            raise _fail(f"--family {family!r}: unknown; choose from {', '.join(FAMILIES)}")
+        config = family_config(family, num_frames=frames, width=width, height=height, fps=fps)
+        paths = write_sequences(out, count, config, seed=seed, prefix=prefix or family)
+    log.info("synth: %d sequences in %s", len(paths), out)
+
+
+@app.command()
+def download(
+    root: Annotated[Path, typer.Option("--root", help="Folder to download ETH3D SLAM into.")] = Path("data/eth3d"),
+    sequences: SequencesOpt = None, base_url: BaseUrlOpt = None, verbose: VerboseOpt = False,
+) -> None:
+    """Download ETH3D SLAM sequences (resumable; verified; skips finished ones)."""
+    from stages.ingest import DownloadConfig, download_eth3d
+
+    setup_logging(verbose, root / ".logs")
+    conf = DownloadConfig() if base_url is None else DownloadConfig(base_url=base_url)
+    results = _guard(download_eth3d, root, _split(sequences), conf)
+    failed = [r for r in results if not r.ok]
+    log.info("download: %d sequences ok, %d failed", len(results) - len(failed), len(failed))
+    for r in failed:
+        log.error("  %s: %s", r.name, r.error)
+    if failed:
+        raise typer.Exit(1)
+
+
+@app.callback()
+def main() -> None:
+    """syncpose: camera poses for RGB-D video datasets."""
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,201 @@
+"""The local executor: runs the units of each stage, skipping what is done, recording what finished.
+
+A stage plans its units of work (one per sequence, or per sequence and pass); each unit carries the
+fingerprint of what it depends on. A unit is skipped when its completion record is ``done`` with the same
+fingerprint and its outputs exist; otherwise it runs, its outputs are written atomically, and only then is
+its record written. A failing unit is recorded as failed with its error and the other units go on.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from stages.common import InputError
+from stages.common.progress import track
+
+from . import faults
+from .layout import RunLayout, safe_name
+from .state import DONE, FAILED, StateStore, UnitRecord
+
+log = logging.getLogger("syncpose.pipeline")
+
+
+@dataclass
+class UnitResult:
+    """What a unit wrote (files or folders) and a few words about it for the log."""
+
+    outputs: list[Path]
+    summary: str | None = None
+
+
+@dataclass
+class Unit:
+    """One piece of work: a stage applied to one sequence (optionally under a qualifier, e.g. a format)."""
+
+    stage: str
+    sequence: str
+    fingerprint: str
+    work: Callable[[], UnitResult]
+    qualifier: str | None = None
+    params: dict[str, Any] = field(default_factory=dict)
+    on_failure: Callable[[str], None] | None = None  # e.g. ingest records the failed sequence row
+
+    @property
+    def id(self) -> str:
+        parts = [safe_name(self.stage)]
+        if self.qualifier:
+            parts.append(safe_name(self.qualifier))
+        parts.append(safe_name(self.sequence))
+        return "/".join(parts)
+
+
+class Stage(ABC):
+    """A stage of the graph. ``plan`` must be cheap and free of side effects; ``prepare`` may fetch data."""
+
+    name: str = ""
+    params: dict[str, Any] = {}
+
+    def prepare(self) -> None:
+        """Make the stage's inputs available (download, synthesize); runs before ``plan``, not on dry runs."""
+
+    @abstractmethod
+    def plan(self) -> list[Unit]:
+        """The stage's units of work with their fingerprints."""
+
+    def finish(self, report: StageReport) -> None:
+        """Gather per-unit outputs into dataset-level manifests and reports."""
+
+
+@dataclass
+class StageReport:
+    stage: str
+    written: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)  # unit id -> error
+    planned: list[str] = field(default_factory=list)
+
+    def line(self) -> str:
+        return f"{self.stage}: {len(self.written)} written, {len(self.skipped)} skipped, {len(self.failed)} failed"
+
+
+def unit_state(store: StateStore, unit: Unit) -> str:
+    """``done`` (up to date), ``stale`` (inputs or config changed, or outputs gone), ``failed`` or ``pending``."""
+    record = store.read(unit.id)
+    if record is None:
+        return "pending"
+    if record.status == FAILED:
+        return "failed"
+    if record.fingerprint != unit.fingerprint or not store.outputs_exist(record):
+        return "stale"
+    return "done"
+
+
+def run_stage(stage: Stage, layout: RunLayout, force: bool = False, dry_run: bool = False) -> StageReport:
+    """Run every unit of ``stage`` that is not already done; never stops at a failing unit."""
+    store = StateStore(layout)
+    if not dry_run:
+        stage.prepare()
+    units = stage.plan()
+    report = StageReport(stage.name, planned=[u.id for u in units])
+    todo: list[Unit] = []
+    for unit in units:
+        state = unit_state(store, unit)
+        if state == "done" and not force:
+            log.info("Skipping %s: nothing changed", unit.id)
+            report.skipped.append(unit.id)
+        else:
+            todo.append(unit)
+            if dry_run:
+                log.info("Would run %s (%s)", unit.id, "forced" if force and state == "done" else state)
+    if dry_run:
+        log.info("%s (dry run): %d to run, %d up to date", stage.name, len(todo), len(report.skipped))
+        return report
+    for unit in track(todo, f"{stage.name}", total=len(todo)):
+        _run_unit(unit, store, report)
+    faults.checkpoint("before-finish")
+    stage.finish(report)
+    log.info(report.line())
+    return report
+
+
+def _run_unit(unit: Unit, store: StateStore, report: StageReport) -> None:
+    start = time.perf_counter()
+    faults.checkpoint("before-work")
+    try:
+        result = unit.work()
+    except InputError as exc:
+        _record_failure(unit, store, report, str(exc), start)
+        return
+    except Exception as exc:  # one broken sequence must not stop the others; the error is recorded
+        log.exception("%s failed unexpectedly", unit.id)
+        _record_failure(unit, store, report, f"{type(exc).__name__}: {exc}", start)
+        return
+    faults.checkpoint("after-work")
+    seconds = time.perf_counter() - start
+    store.write(
+        UnitRecord(
+            unit=unit.id,
+            stage=unit.stage,
+            sequence=unit.sequence,
+            status=DONE,
+            fingerprint=unit.fingerprint,
+            outputs=[store.relative(p) for p in result.outputs],
+            params=unit.params,
+            summary=result.summary,
+            finished_at=_now(),
+            seconds=round(seconds, 3),
+        )
+    )
+    faults.checkpoint("after-record")
+    report.written.append(unit.id)
+    log.info("%s: %s (%.1f s)", unit.id, result.summary or "done", seconds)
+
+
+def _record_failure(unit: Unit, store: StateStore, report: StageReport, error: str, start: float) -> None:
+    log.error("%s failed: %s", unit.id, error)
+    if unit.on_failure is not None:
+        try:
+            unit.on_failure(error)
+        except Exception:  # recording the failure must not hide the original error
+            log.exception("%s: could not record the failure", unit.id)
+    store.write(
+        UnitRecord(
+            unit=unit.id,
+            stage=unit.stage,
+            sequence=unit.sequence,
+            status=FAILED,
+            fingerprint=unit.fingerprint,
+            params=unit.params,
+            error=error,
+            finished_at=_now(),
+            seconds=round(time.perf_counter() - start, 3),
+        )
+    )
+    report.failed[unit.id] = error
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def run_stages(stages: Sequence[Stage], layout: RunLayout, force: bool = False, dry_run: bool = False) -> list[StageReport]:
+    """Run stages in order; a stage's failed sequences simply have no inputs for the next stage."""
+    return [run_stage(stage, layout, force=force, dry_run=dry_run) for stage in stages]
+
+
+def remove_stale_temporaries(layout: RunLayout) -> int:
+    """Delete temporary files left by a killed atomic write (``.<name>.<random>.tmp``); returns the count."""
+    count = 0
+    if layout.root.exists():
+        for path in layout.root.rglob(".*.tmp"):
+            if path.is_file():
+                path.unlink(missing_ok=True)
+                count += 1
+    return count

@@ -1,0 +1,93 @@
+"""``syncpose status``: a stage x sequence table of done / stale / failed (with reason) / pending."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from rich.table import Table
+
+from manifests import ManifestError, read_manifest
+from stages.common import InputError
+
+from .context import RunContext
+from .runner import Stage, Unit, unit_state
+from .state import FAILED, StateStore, UnitRecord
+from .steps import EvaluateStep, ExportStep, IngestStep
+from .steps.sources import PoseSource
+
+log = logging.getLogger("syncpose.pipeline")
+
+STYLE = {"done": "green", "stale": "yellow", "failed": "red", "pending": "dim"}
+
+
+def _step_for(ctx: RunContext, record: UnitRecord) -> Stage:
+    params = record.params
+    if record.stage == "export":
+        return ExportStep(ctx, params["format"], PoseSource(params["source"]), Path(params["out"]))
+    if record.stage == "evaluate":
+        if params.get("source"):
+            return EvaluateStep(ctx, source=PoseSource(params["source"]), label=params["label"])
+        return EvaluateStep(ctx, trajectories={k: Path(v) for k, v in params["trajectories"].items()}, label=params["label"])
+    return IngestStep(ctx)
+
+
+def column_of(record: UnitRecord) -> str:
+    """Column title for a record: its stage, and its qualifier (e.g. "export gt-tum")."""
+    parts = record.unit.split("/")
+    return " ".join(parts[:-1])
+
+
+def unit_states(ctx: RunContext) -> dict[str, dict[str, tuple[str, str | None]]]:
+    """column -> sequence -> (state, failure reason)."""
+    store = StateStore(ctx.layout)
+    records = store.all()
+    planned: dict[str, Unit] = {}
+    steps: dict[str, Stage] = {"ingest": IngestStep(ctx)}
+    for record in records:
+        steps.setdefault(column_of(record), _step_for(ctx, record))
+    for column, step in steps.items():
+        try:
+            for unit in step.plan():
+                planned[unit.id] = unit
+        except (InputError, ManifestError, OSError, KeyError, ValueError) as exc:
+            log.warning("status: cannot re-plan %s (%s); showing recorded states", column, exc)
+    table: dict[str, dict[str, tuple[str, str | None]]] = {}
+    for record in records:
+        unit = planned.get(record.unit)
+        if record.status == FAILED:
+            state = "failed"
+        elif unit is None:
+            state = "stale"  # its inputs are gone or no longer planned
+        else:
+            state = unit_state(store, unit)
+        table.setdefault(column_of(record), {})[record.sequence] = (state, record.error)
+    for unit_id, unit in planned.items():
+        column = " ".join(unit_id.split("/")[:-1])
+        table.setdefault(column, {}).setdefault(unit.sequence, ("pending", None))
+    return table
+
+
+def status_table(ctx: RunContext) -> Table:
+    """The rich table printed by ``syncpose status``."""
+    states = unit_states(ctx)
+    sequences: set[str] = {seq for col in states.values() for seq in col}
+    if ctx.layout.sequences.exists():
+        sequences |= set(read_manifest(ctx.layout.sequences, "sequences")["name"].to_pylist())
+    columns = sorted(states, key=lambda c: (["ingest", "export", "evaluate"].index(c.split()[0]) if c.split()[0] in ("ingest", "export", "evaluate") else 9, c))
+    table = Table(title=f"syncpose status: {ctx.layout.root} ({ctx.config.dataset})")
+    table.add_column("sequence")
+    for column in columns:
+        table.add_column(column)
+    for seq in sorted(sequences):
+        cells = []
+        for column in columns:
+            state, error = states.get(column, {}).get(seq, ("-", None))
+            text = state if error is None else f"{state}: {error}"
+            cells.append(f"[{STYLE.get(state, '')}]{_escape(text)}[/]" if state in STYLE else text)
+        table.add_row(_escape(seq), *cells)
+    return table
+
+
+def _escape(text: str) -> str:
+    return text.replace("[", "\\[")

@@ -1,0 +1,57 @@
+"""Export as units: one per (sequence, format, pose source)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from manifests import read_manifest, read_metadata
+from stages.common import InputError
+from stages.export import ExportFormat, export_sequence
+
+from ..context import RunContext, manifest_fingerprint
+from ..fingerprint import fingerprint
+from ..runner import Stage, Unit, UnitResult
+from .sources import PoseSource
+
+log = logging.getLogger("syncpose.pipeline")
+
+
+class ExportStep(Stage):
+    name = "export"
+
+    def __init__(self, ctx: RunContext, fmt: ExportFormat, source: PoseSource, out_dir: Path | None = None) -> None:
+        self.ctx = ctx
+        self.fmt = ExportFormat(fmt)
+        self.source = source
+        self.out_dir = (out_dir or ctx.layout.export_dir(source.label, self.fmt.value)).resolve()
+        self.params = {"format": self.fmt.value, "source": source.label, "out": str(self.out_dir)}
+
+    def plan(self) -> list[Unit]:
+        units = []
+        for sequence in self.ctx.ingested_sequences():
+            if not self.source.available(self.ctx, sequence):
+                log.warning("%s: no %s poses; not exported", sequence, self.source.label)
+                continue
+            units.append(self._unit(sequence))
+        return units
+
+    def _unit(self, sequence: str) -> Unit:
+        layout = self.ctx.layout
+        inputs = {"frames": manifest_fingerprint(layout.frames(sequence)),
+                  "poses": self.source.fingerprint(self.ctx, sequence)}
+        fp = fingerprint(self.name, self.params, inputs)
+
+        def work() -> UnitResult:
+            frames = read_manifest(layout.frames(sequence), "frames")
+            poses = self.source.load(self.ctx, sequence, frames)
+            if poses.num_rows == 0:
+                raise InputError(self.source.path(self.ctx, sequence), f"no {self.source.label} poses to export")
+            runtime = None
+            if not self.source.is_ground_truth:
+                value = read_metadata(self.source.path(self.ctx, sequence)).get("runtime_s")
+                runtime = float(value) if value is not None else None
+            written = export_sequence(self.fmt, frames, poses, self.out_dir, runtime_s=runtime)
+            return UnitResult(list(written), f"{poses.num_rows} poses -> {self.fmt.value}")
+
+        return Unit(self.name, sequence, fp, work, qualifier=f"{self.source.label}-{self.fmt.value}", params=self.params)
