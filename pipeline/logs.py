@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from pathlib import Path
 
@@ -21,7 +22,11 @@ def setup_logging(verbose: bool = False, log_dir: Path | None = None) -> logging
         handler.close()
     logger.setLevel(logging.DEBUG)
     logger.propagate = False
-    console = RichHandler(console=CONSOLE, show_path=False, rich_tracebacks=False, markup=False)
+    if CONSOLE.is_terminal:
+        console: logging.Handler = RichHandler(console=CONSOLE, show_path=False, markup=False)
+    else:  # pipes and CI logs: one unwrapped line per message, so paths stay greppable
+        console = logging.StreamHandler(sys.stderr)
+        console.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(message)s", "%H:%M:%S"))
     console.setLevel(logging.DEBUG if verbose else logging.INFO)
     logger.addHandler(console)
     if log_dir is not None:

@@ -1,0 +1,47 @@
+"""SIGKILL at chosen points of a run, then rerun: same outputs as an uninterrupted run, no duplicates."""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+import pyarrow.compute as pc
+import pytest
+
+from .helpers import cli_subprocess, make_dataset, manifest_tables
+
+FAULTS = ["before-work@1", "before-work@2", "after-work@2", "after-record@2", "before-finish@1"]
+
+
+def _annotate(data: Path, run: Path, fault: str | None = None):
+    env = {"SYNCPOSE_FAULT": fault} if fault else None
+    return cli_subprocess("ingest", "--dataset", "folder", "--root", data, "--run-dir", run, env=env)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    base = tmp_path_factory.mktemp("kill")
+    data = make_dataset(base / "data", bad="seq_b")
+    run = base / "reference"
+    result = _annotate(data, run)
+    assert result.returncode == 1, result.stderr  # seq_b is bad on purpose
+    return data, manifest_tables(run)
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+def test_kill_then_rerun_matches_uninterrupted_run(reference: tuple[Path, dict], tmp_path: Path, fault: str) -> None:
+    data, expected = reference
+    run = tmp_path / "run"
+    killed = _annotate(data, run, fault)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    resumed = _annotate(data, run)
+    assert resumed.returncode == 1, resumed.stderr
+    got = manifest_tables(run)
+    assert sorted(got) == sorted(expected)
+    for name, table in expected.items():
+        assert got[name].equals(table), name
+    sequences = got["manifests/sequences.parquet"]
+    assert len(pc.unique(sequences["name"])) == sequences.num_rows == 3
+    assert not list(run.rglob(".*.tmp")), "temporary files of the killed write must be cleaned up"
+    if fault.startswith("after-record"):
+        assert "Skipping ingest/seq_a: nothing changed" in resumed.stderr
