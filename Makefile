@@ -42,7 +42,7 @@ annotate: install
 	$(BIN)/syncpose annotate --dataset $(DATASET) $(ROOT_ARG) --run-dir $(RUN_DIR) $(ARGS)
 
 stage: install
-	$(BIN)/syncpose $(STAGE) --dataset $(DATASET) $(ROOT_ARG) --run-dir $(RUN_DIR) $(ARGS)
+	$(BIN)/syncpose $(STAGE) --dataset $(DATASET) $(if $(filter ingest,$(STAGE)),$(ROOT_ARG),) --run-dir $(RUN_DIR) $(ARGS)
 
 export: install
 	$(BIN)/syncpose export --run-dir $(RUN_DIR) --format $(FORMAT) $(ARGS)

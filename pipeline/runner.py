@@ -8,6 +8,7 @@ its record written. A failing unit is recorded as failed with its error and the 
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from abc import ABC, abstractmethod
@@ -21,6 +22,7 @@ from stages.common import InputError
 from stages.common.progress import track
 
 from . import faults
+from .fingerprint import to_plain
 from .layout import RunLayout, safe_name
 from .state import DONE, FAILED, StateStore, UnitRecord
 
@@ -72,6 +74,10 @@ class Stage(ABC):
     def finish(self, report: StageReport) -> None:
         """Gather per-unit outputs into dataset-level manifests and reports."""
 
+    def effective_config(self) -> dict[str, Any]:
+        """The settings this stage runs with, logged once per run."""
+        return dict(self.params)
+
 
 @dataclass
 class StageReport:
@@ -100,6 +106,7 @@ def unit_state(store: StateStore, unit: Unit) -> str:
 def run_stage(stage: Stage, layout: RunLayout, force: bool = False, dry_run: bool = False) -> StageReport:
     """Run every unit of ``stage`` that is not already done; never stops at a failing unit."""
     store = StateStore(layout)
+    log.info("%s config: %s", stage.name, json.dumps(to_plain(stage.effective_config()), sort_keys=True))
     if not dry_run:
         stage.prepare()
     units = stage.plan()

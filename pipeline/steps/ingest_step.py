@@ -31,6 +31,11 @@ class IngestStep(Stage):
     def root(self) -> Path:
         return Path(self.ctx.config.root)
 
+    def effective_config(self) -> dict:
+        conf = self.ctx.config
+        return {"dataset": conf.dataset, "root": conf.root, "sequences": conf.sequences, "ingest": conf.ingest,
+                **({"download": conf.download} if conf.preset.download else {})}
+
     def prepare(self) -> None:
         preset = self.ctx.config.preset
         if preset.synthesize:

@@ -37,6 +37,7 @@ def _new_progress(transient: bool) -> Progress:
         TimeRemainingColumn(),
         console=CONSOLE,
         transient=transient,
+        disable=not CONSOLE.is_terminal,  # pipes and CI logs get the log lines only
     )
 
 

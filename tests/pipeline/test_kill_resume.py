@@ -45,3 +45,31 @@ def test_kill_then_rerun_matches_uninterrupted_run(reference: tuple[Path, dict],
     assert not list(run.rglob(".*.tmp")), "temporary files of the killed write must be cleaned up"
     if fault.startswith("after-record"):
         assert "Skipping ingest/seq_a: nothing changed" in resumed.stderr
+
+
+def _tree_bytes(folder: Path) -> dict[str, bytes]:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("fault", ["after-work@1", "before-finish@1"])
+def test_kill_during_export_and_evaluate_then_rerun(reference: tuple[Path, dict], tmp_path: Path, fault: str) -> None:
+    data, _ = reference
+    runs = {}
+    for name, kill in (("clean", None), ("killed", fault)):
+        run = tmp_path / name
+        assert _annotate(data, run).returncode == 1  # seq_b stays bad: the others go on
+        export = ["export", "--run-dir", run, "--format", "colmap", "--source", "gt"]
+        evaluate = ["evaluate", "--run-dir", run, "--source", "gt"]
+        if kill:
+            assert cli_subprocess(*export, env={"SYNCPOSE_FAULT": kill}).returncode == -signal.SIGKILL
+            assert cli_subprocess(*evaluate, env={"SYNCPOSE_FAULT": kill}).returncode == -signal.SIGKILL
+        assert cli_subprocess(*export).returncode == 0
+        assert cli_subprocess(*evaluate).returncode == 0
+        runs[name] = run
+    assert _tree_bytes(runs["killed"] / "exports") == _tree_bytes(runs["clean"] / "exports")
+    clean, killed = manifest_tables(runs["clean"]), manifest_tables(runs["killed"])
+    assert sorted(clean) == sorted(killed)
+    for name in clean:
+        if name.startswith(("reports/", "manifests/evaluations")):
+            assert killed[name].drop_columns(["trajectory"]).equals(clean[name].drop_columns(["trajectory"])), name
+    assert killed["reports/gt.parquet"].num_rows == 2
