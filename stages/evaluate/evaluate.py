@@ -1,0 +1,202 @@
+"""Score one estimated trajectory against a sequence's ground truth, by ETH3D's SLAM benchmark rules.
+
+The rules (DESIGN section 5):
+1. Ground truth: the frames whose ``gt_world_from_cam`` is set. Ingest already interpolated it at the
+   image timestamps and dropped it where its samples are more than 1/75 s apart.
+2. The estimate is interpolated at those timestamps (linear position, slerp rotation), across any gap,
+   and its first / last pose is held before / after its ends -- a lost tail is penalised, not skipped.
+3. Umeyama alignment of the estimated onto the true camera centres, SE(3) and Sim(3); the ATE is the
+   RMSE of the position residuals after alignment, in cm.
+4. ``num_estimated`` counts ground-truth frames with an estimated pose within ``match_tolerance_s`` of
+   their timestamp (a real pose, not an interpolated one). ``success`` = SE(3) ATE below
+   ``success_threshold_cm`` and every ground-truth frame estimated.
+5. RPE (alignment-free): over pairs of consecutive frames (frame i and i + 1) that both have ground
+   truth, the error of the estimated relative motion; RMSE of its translation (cm) and angle (deg).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from manifests import column_to_matrices
+from stages.common import Trajectory, interpolate_trajectory, read_tum_trajectory
+
+from .alignment import DEGENERATE_VARIANCE
+from .metrics import absolute_trajectory_error, relative_pose_errors
+
+logger = logging.getLogger("syncpose.evaluate")
+
+M_TO_CM = 100.0
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """success_threshold_cm: SE(3) ATE below this (and full coverage) is a success (ETH3D shows larger
+    errors as "fail"); match_tolerance_s: how close an estimated pose's timestamp must be to a frame's
+    for the frame to count as estimated."""
+
+    success_threshold_cm: float = 10.0
+    match_tolerance_s: float = 1e-3
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def trajectory_from_poses(poses: pa.Table) -> Trajectory:
+    """A POSES table of one sequence, method and pass -> Trajectory sorted by timestamp.
+
+    Raises:
+        ValueError: several sequences / methods / passes, or two poses with the same timestamp.
+    """
+    for column in ("sequence", "method", "pass"):
+        values = poses.column(column).unique().to_pylist()
+        if len(values) > 1:
+            raise ValueError(f"poses table mixes several {column} values {sorted(map(str, values))}; pass one")
+    ts = np.asarray(poses.column("timestamp").to_numpy(), dtype=np.float64)
+    mats, _ = column_to_matrices(poses.column("world_from_cam"))
+    order = np.argsort(ts, kind="stable")
+    ts, mats = ts[order], mats[order]
+    if np.any(np.diff(ts) <= 0):
+        k = int(np.flatnonzero(np.diff(ts) <= 0)[0])
+        raise ValueError(f"poses table has two poses at timestamp {ts[k]}")
+    return Trajectory(ts, mats)
+
+
+def count_estimated(estimate_ts: np.ndarray, query_ts: np.ndarray, tolerance_s: float) -> int:
+    """How many of ``query_ts`` [M] have an ``estimate_ts`` [N] (sorted) within ``tolerance_s``."""
+    if len(estimate_ts) == 0 or len(query_ts) == 0:
+        return 0
+    hi = np.searchsorted(estimate_ts, query_ts).clip(0, len(estimate_ts) - 1)
+    lo = (hi - 1).clip(0, len(estimate_ts) - 1)
+    nearest = np.minimum(np.abs(estimate_ts[hi] - query_ts), np.abs(estimate_ts[lo] - query_ts))
+    return int(np.sum(nearest <= tolerance_s))
+
+
+def _empty_row(sequence: str, method: str, pass_: int | None, source: str) -> dict[str, Any]:
+    return {
+        "sequence": sequence,
+        "method": method,
+        "pass": pass_,
+        "trajectory": source,
+        "num_frames": 0,
+        "num_estimated": 0,
+        "ate_se3_cm": None,
+        "ate_sim3_cm": None,
+        "sim3_scale": None,
+        "rpe_trans_cm": None,
+        "rpe_rot_deg": None,
+        "success": False,
+        "error": None,
+    }
+
+
+def evaluate_trajectory(
+    sequence: str,
+    frames: pa.Table,
+    estimate: Trajectory | None,
+    *,
+    method: str,
+    pass_: int | None,
+    source: str,
+    conf: EvaluateConfig = EvaluateConfig(),
+) -> dict[str, Any]:
+    """One EVALUATIONS row (a dict keyed by the schema's column names) for ``estimate`` on ``sequence``.
+
+    An unevaluable case -- no ground truth, no or an empty estimate, non-finite poses -- gives a row
+    with ``success`` False and ``error`` saying why, not an exception. ``sim3_scale`` is the scale that
+    maps the estimate onto the ground truth (null when all estimated positions coincide).
+
+    Args:
+        frames: FRAMES table of ``sequence`` (rows of other sequences are an error).
+        estimate: world_from_cam poses with timestamps in the frames' clock, or None.
+        source: the file or manifest the estimate came from, stored in the ``trajectory`` column.
+
+    Raises:
+        ValueError: ``frames`` holds rows of another sequence (a caller bug, not a data problem).
+    """
+    names = set(frames.column("sequence").unique().to_pylist())
+    if names - {sequence}:
+        raise ValueError(f"frames table holds sequences {sorted(names)}, expected only {sequence!r}")
+    row = _empty_row(sequence, method, pass_, source)
+
+    gt_all, has_gt = column_to_matrices(frames.column("gt_world_from_cam"))
+    frame_ts = np.asarray(frames.column("timestamp").to_numpy(), dtype=np.float64)
+    order = np.argsort(np.asarray(frames.column("index").to_numpy()), kind="stable")
+    gt_all, has_gt, frame_ts = gt_all[order], has_gt[order], frame_ts[order]
+    gt_ts, gt = frame_ts[has_gt], gt_all[has_gt]
+    row["num_frames"] = int(has_gt.sum())
+
+    def unevaluable(reason: str) -> dict[str, Any]:
+        row["error"] = reason
+        logger.warning("%s (%s): not evaluated: %s", sequence, method, reason)
+        return row
+
+    if row["num_frames"] == 0:
+        return unevaluable("no frame has ground truth (test split, or outside the ground truth's time range)")
+    if estimate is None or len(estimate) == 0:
+        return unevaluable("no estimated poses")
+    if not np.isfinite(estimate.world_from_cam).all() or not np.isfinite(estimate.timestamps).all():
+        return unevaluable("the estimate has NaN or infinite values")
+    if estimate.timestamps[-1] < gt_ts[0] or estimate.timestamps[0] > gt_ts[-1]:
+        logger.warning(
+            "%s (%s): estimate timestamps [%.3f, %.3f] do not overlap the ground truth's [%.3f, %.3f]; "
+            "is it in the same clock?", sequence, method, estimate.timestamps[0], estimate.timestamps[-1],
+            gt_ts[0], gt_ts[-1],
+        )
+
+    row["num_estimated"] = count_estimated(estimate.timestamps, gt_ts, conf.match_tolerance_s)
+    est, _ = interpolate_trajectory(estimate, gt_ts, max_gap=None, hold_ends=True)  # valid everywhere
+    gt_pos, est_pos = gt[:, :3, 3], est[:, :3, 3]
+
+    ate_se3, _ = absolute_trajectory_error(gt_pos, est_pos, with_scale=False)
+    row["ate_se3_cm"] = ate_se3 * M_TO_CM
+    spread = float(np.mean(np.sum((est_pos - est_pos.mean(axis=0)) ** 2, axis=1)))
+    if spread > DEGENERATE_VARIANCE:
+        ate_sim3, sim3 = absolute_trajectory_error(gt_pos, est_pos, with_scale=True)
+        row["ate_sim3_cm"], row["sim3_scale"] = ate_sim3 * M_TO_CM, sim3.scale
+
+    est_all = np.full_like(gt_all, np.nan)
+    est_all[has_gt] = est
+    pair = np.flatnonzero(has_gt[:-1] & has_gt[1:])
+    if len(pair):
+        trans, rot = relative_pose_errors(gt_all[pair], gt_all[pair + 1], est_all[pair], est_all[pair + 1])
+        row["rpe_trans_cm"] = float(np.sqrt(np.mean(trans**2))) * M_TO_CM
+        row["rpe_rot_deg"] = float(np.degrees(np.sqrt(np.mean(rot**2))))
+
+    row["success"] = bool(
+        row["ate_se3_cm"] < conf.success_threshold_cm and row["num_estimated"] == row["num_frames"]
+    )
+    logger.info(
+        "%s (%s): ATE SE(3) %.3f cm, Sim(3) %s cm, %d/%d frames estimated: %s",
+        sequence, method, row["ate_se3_cm"],
+        "n/a" if row["ate_sim3_cm"] is None else f"{row['ate_sim3_cm']:.3f}",
+        row["num_estimated"], row["num_frames"], "success" if row["success"] else "fail",
+    )
+    return row
+
+
+def evaluate_tum_file(
+    sequence: str,
+    frames: pa.Table,
+    path: str | os.PathLike[str],
+    *,
+    method: str,
+    pass_: int | None = None,
+    conf: EvaluateConfig = EvaluateConfig(),
+) -> dict[str, Any]:
+    """Score any TUM trajectory file (``timestamp tx ty tz qx qy qz qw``, world_from_cam) on ``sequence``.
+
+    Raises:
+        InputError: the file is missing or malformed (naming the file and line).
+    """
+    estimate = read_tum_trajectory(path)
+    return evaluate_trajectory(
+        sequence, frames, estimate, method=method, pass_=pass_, source=str(Path(path)), conf=conf
+    )
