@@ -15,6 +15,7 @@ import typer
 from manifests import ManifestError
 from stages.common import InputError
 from stages.export import ExportFormat
+from stages.ingest import DownloadConfig, DownloadError, download_eth3d
 
 from . import __version__
 from .config import PRESETS, DatasetName, RunConfig
@@ -151,7 +152,7 @@ def _finish(reports: list[StageReport]) -> None:
 def _guard(fn, *args, **kwargs):  # noqa: ANN001, ANN202 - tiny adapter turning input errors into exit 2
     try:
         return fn(*args, **kwargs)
-    except (InputError, ManifestError, FileNotFoundError) as exc:
+    except (InputError, ManifestError, DownloadError, FileNotFoundError) as exc:
         raise _fail(str(exc)) from exc
 
 
@@ -315,8 +316,6 @@ def download(
     sequences: SequencesOpt = None, base_url: BaseUrlOpt = None, verbose: VerboseOpt = False,
 ) -> None:
     """Download ETH3D SLAM sequences (resumable; verified; skips finished ones)."""
-    from stages.ingest import DownloadConfig, download_eth3d
-
     setup_logging(verbose, root / ".logs")
     conf = DownloadConfig() if base_url is None else DownloadConfig(base_url=base_url)
     results = _guard(download_eth3d, root, _split(sequences), conf)
