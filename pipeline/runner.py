@@ -12,7 +12,7 @@ import json
 import logging
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -145,21 +145,8 @@ def _run_unit(unit: Unit, store: StateStore, report: StageReport) -> None:
         _record_failure(unit, store, report, f"{type(exc).__name__}: {exc}", start)
         return
     faults.checkpoint("after-work")
-    seconds = time.perf_counter() - start
-    store.write(
-        UnitRecord(
-            unit=unit.id,
-            stage=unit.stage,
-            sequence=unit.sequence,
-            status=DONE,
-            fingerprint=unit.fingerprint,
-            outputs=[store.relative(p) for p in result.outputs],
-            params=unit.params,
-            summary=result.summary,
-            finished_at=_now(),
-            seconds=round(seconds, 3),
-        )
-    )
+    seconds = _write_record(unit, store, DONE, start, outputs=[store.relative(p) for p in result.outputs],
+                            summary=result.summary)
     faults.checkpoint("after-record")
     report.written.append(unit.id)
     log.info("%s: %s (%.1f s)", unit.id, result.summary or "done", seconds)
@@ -172,29 +159,21 @@ def _record_failure(unit: Unit, store: StateStore, report: StageReport, error: s
             unit.on_failure(error)
         except Exception:  # recording the failure must not hide the original error
             log.exception("%s: could not record the failure", unit.id)
-    store.write(
-        UnitRecord(
-            unit=unit.id,
-            stage=unit.stage,
-            sequence=unit.sequence,
-            status=FAILED,
-            fingerprint=unit.fingerprint,
-            params=unit.params,
-            error=error,
-            finished_at=_now(),
-            seconds=round(time.perf_counter() - start, 3),
-        )
-    )
+    _write_record(unit, store, FAILED, start, error=error)
     report.failed[unit.id] = error
 
 
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
-def run_stages(stages: Sequence[Stage], layout: RunLayout, force: bool = False, dry_run: bool = False) -> list[StageReport]:
-    """Run stages in order; a stage's failed sequences simply have no inputs for the next stage."""
-    return [run_stage(stage, layout, force=force, dry_run=dry_run) for stage in stages]
+def _write_record(unit: Unit, store: StateStore, status: str, start: float, **fields: Any) -> float:
+    """Write the unit's completion record (the last write of a unit); returns its run time in seconds."""
+    seconds = time.perf_counter() - start
+    store.write(
+        UnitRecord(
+            unit=unit.id, stage=unit.stage, sequence=unit.sequence, status=status, fingerprint=unit.fingerprint,
+            params=unit.params, finished_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            seconds=round(seconds, 3), **fields,
+        )
+    )
+    return seconds
 
 
 def remove_stale_temporaries(layout: RunLayout) -> int:
