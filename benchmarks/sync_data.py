@@ -1,0 +1,53 @@
+"""Synthetic synchronization problems for the benchmark: known poses, perturbed pairwise transforms."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from syncmatch.geometry import axis_angle_to_matrix, make_transform, random_rotation, relative_transforms
+
+
+def scene_poses(num_views: int, generator: torch.Generator) -> torch.Tensor:
+    """Cameras in a 2 m cube with orientations within 45 degrees of view 0. -> [N x 4 x 4] world_from_cam"""
+    rot = random_rotation((num_views,), 45.0, generator)
+    trans = torch.rand(num_views, 3, generator=generator, dtype=torch.float64) * 2.0 - 1.0
+    poses = make_transform(rot, trans)
+    return torch.linalg.solve(poses[:1], poses)
+
+
+def video_poses(num_views: int, generator: torch.Generator, step_deg: float = 2.0, step_m: float = 0.03) -> torch.Tensor:
+    """A random-walk camera path (for the long-sequence study). -> [N x 4 x 4]"""
+    steps = make_transform(
+        random_rotation((num_views - 1,), step_deg, generator),
+        torch.randn(num_views - 1, 3, generator=generator, dtype=torch.float64) * step_m,
+    )
+    poses = [torch.eye(4, dtype=torch.float64)]
+    for k in range(num_views - 1):
+        poses.append(poses[-1] @ steps[k])
+    return torch.stack(poses)
+
+
+def perturbation(count: int, rot_deg: float, trans_m: float, generator: torch.Generator) -> torch.Tensor:
+    """Rigid perturbations with a random axis and angle exactly `rot_deg`, and a random direction
+    with length exactly `trans_m`. -> [count x 4 x 4]"""
+    axis = torch.randn(count, 3, generator=generator, dtype=torch.float64)
+    axis = axis / axis.norm(dim=-1, keepdim=True)
+    direction = torch.randn(count, 3, generator=generator, dtype=torch.float64)
+    direction = direction / direction.norm(dim=-1, keepdim=True)
+    return make_transform(axis_angle_to_matrix(axis * math.radians(rot_deg)), direction * trans_m)
+
+
+def window_pairs(num_views: int, window: int) -> torch.Tensor:
+    """Pairs (i, j) with 0 < j - i < window. -> [P x 2]"""
+    first = torch.arange(num_views).repeat_interleave(window - 1)
+    offset = torch.arange(1, window).repeat(num_views)
+    keep = first + offset < num_views
+    return torch.stack([first[keep], (first + offset)[keep]], dim=1)
+
+
+def noisy_pairwise(poses: torch.Tensor, pairs: torch.Tensor, rot_deg: float, trans_m: float,
+                   generator: torch.Generator) -> torch.Tensor:
+    """cam_i_from_cam_j per pair with an independent perturbation each. -> [P x 4 x 4]"""
+    return relative_transforms(poses, pairs) @ perturbation(len(pairs), rot_deg, trans_m, generator)

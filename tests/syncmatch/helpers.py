@@ -1,0 +1,43 @@
+"""Synthetic poses and pairwise measurements with known answers (float64)."""
+
+from __future__ import annotations
+
+import torch
+
+from syncmatch.geometry import anchor_to_first, make_transform, random_rotation, relative_transforms
+
+
+def random_poses(num_views: int, generator: torch.Generator, spread: float = 1.0) -> torch.Tensor:
+    """Arbitrary world_from_cam poses, view 0 = identity. -> [N x 4 x 4]"""
+    rot = random_rotation((num_views,), 180.0, generator)
+    trans = torch.randn(num_views, 3, generator=generator, dtype=torch.float64) * spread
+    return anchor_to_first(make_transform(rot, trans))
+
+
+def trajectory(num_views: int, generator: torch.Generator, step_deg: float = 3.0, step_m: float = 0.05) -> torch.Tensor:
+    """A smooth-ish random walk of camera poses (a video). -> [N x 4 x 4]"""
+    steps = make_transform(
+        random_rotation((num_views - 1,), step_deg, generator),
+        torch.randn(num_views - 1, 3, generator=generator, dtype=torch.float64) * step_m,
+    )
+    poses = [torch.eye(4, dtype=torch.float64)]
+    for k in range(num_views - 1):
+        poses.append(poses[-1] @ steps[k])
+    return torch.stack(poses)
+
+
+def window_pairs(num_views: int, window: int) -> torch.Tensor:
+    """Pairs with 0 < j - i < window (window >= num_views gives all pairs). -> [P x 2]"""
+    return torch.tensor([(i, j) for i in range(num_views) for j in range(i + 1, min(num_views, i + window))])
+
+
+def noisy_relative(
+    poses: torch.Tensor, pairs: torch.Tensor, rot_deg: float, trans_m: float, generator: torch.Generator
+) -> torch.Tensor:
+    """cam_i_from_cam_j for each pair, right-multiplied by a random perturbation. -> [P x 4 x 4]"""
+    rel = relative_transforms(poses, pairs)
+    noise = make_transform(
+        random_rotation((len(pairs),), rot_deg, generator),
+        torch.randn(len(pairs), 3, generator=generator, dtype=torch.float64) * trans_m,
+    )
+    return rel @ noise
