@@ -280,7 +280,7 @@ def annotate(
 
 @app.command()
 def synth(
-    out: Annotated[Path, typer.Option("--out", help="Folder to write the sequences into (ETH3D SLAM layout).")],
+    out: Annotated[Optional[Path], typer.Option("--out", help="Folder to write the sequences into (ETH3D SLAM layout).")] = None,
     suite: Annotated[bool, typer.Option("--suite", help="Write the difficulty suite: sequences per family, named by family.")] = False,
     family: Annotated[str, typer.Option("--family", help="Family for a non-suite set (see --list-families).")] = "easy",
     count: Annotated[int, typer.Option("--count", min=1, help="Number of sequences (non-suite), or per family with --suite.")] = 1,
@@ -291,22 +291,29 @@ def synth(
     seed: SeedOpt = 0,
     prefix: Annotated[Optional[str], typer.Option("--prefix", help="Name prefix for a non-suite set (default: the family).")] = None,
     list_families: Annotated[bool, typer.Option("--list-families", help="Print the families and exit.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Re-render sequences that exist with other settings.")] = False,
     verbose: VerboseOpt = False,
 ) -> None:
     """Render synthetic RGB-D sequences with exact ground truth (the demo data and the difficulty suite)."""
-    from stages.synth import FAMILIES, family_config, write_sequences, write_suite
+    from stages.synth import FAMILIES, SynthOutputError, family_config, write_sequences, write_suite
 
-    setup_logging(verbose, out / ".logs")
     if list_families:
         typer.echo("\n".join(FAMILIES))
         return
-    if suite:
-        paths = write_suite(out, seed=seed, per_family=count, num_frames=frames, width=width, height=height)
-    else:
-        if family not in FAMILIES:
-            raise _fail(f"--family {family!r}: unknown; choose from {', '.join(FAMILIES)}")
-        config = family_config(family, num_frames=frames, width=width, height=height, fps=fps)
-        paths = write_sequences(out, count, config, seed=seed, prefix=prefix or family)
+    if out is None:
+        raise _fail("pass --out DIR")
+    setup_logging(verbose, out / ".logs")
+    if not suite and family not in FAMILIES:
+        raise _fail(f"--family {family!r}: unknown; choose from {', '.join(FAMILIES)}")
+    try:
+        if suite:
+            paths = write_suite(out, seed=seed, per_family=count, num_frames=frames, width=width, height=height,
+                                fps=fps, overwrite=force)
+        else:
+            config = family_config(family, num_frames=frames, width=width, height=height, fps=fps)
+            paths = write_sequences(out, count, config, seed=seed, prefix=prefix or family, overwrite=force)
+    except (SynthOutputError, ValueError) as exc:
+        raise _fail(str(exc)) from exc
     log.info("synth: %d sequences in %s", len(paths), out)
 
 

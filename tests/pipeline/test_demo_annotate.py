@@ -1,0 +1,26 @@
+"""`annotate` on the embedded demo: renders it on first use, ingests it, and its ground truth scores exactly."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from manifests import read_manifest
+from stages.synth import DEMO_SEQUENCES
+
+from .helpers import cli
+
+
+def test_annotate_demo_renders_ingests_and_exports(tmp_path: Path) -> None:
+    data, run = tmp_path / "demo", tmp_path / "run"
+    code, out = cli("annotate", "--dataset", "demo", "--root", data, "--run-dir", run)
+    assert code == 0, out
+    assert "No pose estimator is installed yet" in out
+    table = read_manifest(run / "manifests" / "sequences.parquet", "sequences")
+    assert table["name"].to_pylist() == sorted(DEMO_SEQUENCES)
+    assert set(table["status"].to_pylist()) == {"ok"} and all(table["has_ground_truth"].to_pylist())
+    assert cli("export", "--run-dir", run, "--format", "nerfstudio", "--source", "gt")[0] == 0
+    assert cli("evaluate", "--run-dir", run, "--source", "gt")[0] == 0
+    report = read_manifest(run / "reports" / "gt.parquet", "evaluations")
+    assert all(report["success"].to_pylist()) and max(report["ate_se3_cm"].to_pylist()) < 1e-6
+    code, out = cli("annotate", "--dataset", "demo", "--root", data, "--run-dir", run)
+    assert code == 0 and "ingest: 0 written, 3 skipped, 0 failed" in out
