@@ -35,7 +35,8 @@ for _path in (HERE, HERE.parent):
 
 import torch  # noqa: E402
 
-from sync_data import noisy_pairwise, scene_poses, video_poses, window_pairs  # noqa: E402
+from sync_data import noisy_pairwise, scene_poses, video_poses  # noqa: E402
+from syncmatch.model import make_pairs  # noqa: E402
 from syncmatch.geometry import pose_errors  # noqa: E402
 from syncmatch.sparse_sync import synchronize_sparse  # noqa: E402
 from syncmatch.synchronization import synchronize, synchronize_chain, synchronize_eig  # noqa: E402
@@ -104,7 +105,7 @@ def accuracy_sweeps(sizes: Sizes, device: torch.device, seed: int) -> list[dict]
             errors = {m: ([], []) for m in METHODS}
             for _ in range(sizes.trials):
                 poses = scene_poses(n, g)
-                pairs = window_pairs(n, n)
+                pairs = make_pairs(n, "all")
                 rel = noisy_pairwise(poses, pairs, rot_deg, trans_m, g).to(device)
                 conf = torch.ones(len(pairs), dtype=torch.float64, device=device)
                 pairs = pairs.to(device)
@@ -126,7 +127,7 @@ def runtime_sweep(sizes: Sizes, device: torch.device, seed: int) -> list[dict]:
     for n in sizes.views:
         g = torch.Generator().manual_seed(seed + n)
         poses = scene_poses(n, g)
-        pairs = window_pairs(n, n)
+        pairs = make_pairs(n, "all")
         rel = noisy_pairwise(poses, pairs, 5.0, 0.05, g).to(device)
         conf = torch.ones(len(pairs), dtype=torch.float64, device=device)
         pairs = pairs.to(device)
@@ -141,7 +142,7 @@ def sparse_sweep(sizes: Sizes, device: torch.device, seed: int) -> list[dict]:
     for n in sizes.sparse_views:
         g = torch.Generator().manual_seed(seed + n)
         poses = video_poses(n, g)
-        pairs = window_pairs(n, sizes.sparse_window)
+        pairs = make_pairs(n, "window", sizes.sparse_window)
         rel = noisy_pairwise(poses, pairs, 0.5, 0.005, g).to(device)
         conf = torch.ones(len(pairs), dtype=torch.float64, device=device)
         pairs = pairs.to(device)

@@ -39,14 +39,6 @@ def perturbation(count: int, rot_deg: float, trans_m: float, generator: torch.Ge
     return make_transform(axis_angle_to_matrix(axis * math.radians(rot_deg)), direction * trans_m)
 
 
-def window_pairs(num_views: int, window: int) -> torch.Tensor:
-    """Pairs (i, j) with 0 < j - i < window. -> [P x 2]"""
-    first = torch.arange(num_views).repeat_interleave(window - 1)
-    offset = torch.arange(1, window).repeat(num_views)
-    keep = first + offset < num_views
-    return torch.stack([first[keep], (first + offset)[keep]], dim=1)
-
-
 def noisy_pairwise(poses: torch.Tensor, pairs: torch.Tensor, rot_deg: float, trans_m: float,
                    generator: torch.Generator) -> torch.Tensor:
     """cam_i_from_cam_j per pair with an independent perturbation each. -> [P x 4 x 4]"""

@@ -42,9 +42,11 @@ def make_pairs(num_views: int, mode: PairMode | str = PairMode.ALL, window: int 
         raise ValueError(f"need at least 2 views to form pairs, got {num_views}")
     if mode is PairMode.WINDOW and window < 2:
         raise ValueError(f"window must be >= 2 (pairs with |i - j| < window), got {window}")
-    span = {PairMode.ALL: num_views, PairMode.ADJACENT: 2, PairMode.WINDOW: window}[mode]
-    pairs = [(i, j) for i in range(num_views) for j in range(i + 1, min(num_views, i + span))]
-    return torch.tensor(pairs, dtype=torch.long)
+    span = {PairMode.ALL: num_views, PairMode.ADJACENT: 2, PairMode.WINDOW: min(window, num_views)}[mode]
+    first = torch.arange(num_views).repeat_interleave(span - 1)
+    second = first + torch.arange(1, span).repeat(num_views)
+    keep = second < num_views
+    return torch.stack([first[keep], second[keep]], dim=1)
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from syncmatch.model import make_pairs
 from syncmatch.geometry import anchor_to_first, make_transform, random_rotation, relative_transforms
 
 
@@ -28,7 +29,7 @@ def trajectory(num_views: int, generator: torch.Generator, step_deg: float = 3.0
 
 def window_pairs(num_views: int, window: int) -> torch.Tensor:
     """Pairs with 0 < j - i < window (window >= num_views gives all pairs). -> [P x 2]"""
-    return torch.tensor([(i, j) for i in range(num_views) for j in range(i + 1, min(num_views, i + window))])
+    return make_pairs(num_views, "window", window)
 
 
 def noisy_relative(
