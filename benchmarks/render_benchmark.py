@@ -71,7 +71,7 @@ def bench_resolution(width: int, height: int, frames: int, seed: int, out_dir: P
     return result
 
 
-def main(argv: list[str] | None = None) -> dict:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer frames (for CI / run_all)")
     parser.add_argument("--out", type=Path, default=None, help="folder for render_benchmark.json")
@@ -108,8 +108,8 @@ def main(argv: list[str] | None = None) -> dict:
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "render_benchmark.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-    return summary
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
