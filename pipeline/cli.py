@@ -22,6 +22,7 @@ from .config import PRESETS, DatasetName, RunConfig
 from .context import RunContext
 from .layout import RunLayout
 from .logs import setup_logging
+from .output import print_result
 from .runner import StageReport, remove_stale_temporaries, run_stage
 from .status import status_table
 from .steps import EvaluateStep, ExportStep, IngestStep
@@ -231,9 +232,7 @@ def status(run_dir: RunDirOpt = None, dataset: DatasetOpt = None, verbose: Verbo
     """Print a stage x sequence table: done / stale / failed (with reason) / pending."""
     config = _existing_config(dataset, run_dir, None)
     setup_logging(verbose)
-    from stages.common.progress import CONSOLE
-
-    CONSOLE.print(status_table(RunContext(config)))
+    print_result(status_table(RunContext(config)))
 
 
 @app.command()

@@ -10,6 +10,7 @@ from stages.common import read_tum_trajectory
 from stages.evaluate import evaluate_trajectory, summarize_evaluations, trajectory_from_poses
 
 from ..context import RunContext, manifest_fingerprint
+from ..output import print_result
 from ..fingerprint import files_fingerprint, fingerprint, to_plain
 from ..runner import Stage, StageReport, Unit, UnitResult
 from .sources import PoseSource
@@ -97,7 +98,5 @@ class EvaluateStep(Stage):
         write_manifest("evaluations", table, self.ctx.layout.report(self.label, ".parquet"))
         self.summary = summarize_evaluations(table)
         atomic_write_text(self.ctx.layout.report(self.label, ".md"), self.summary.markdown())
-        from stages.common.progress import CONSOLE
-
-        CONSOLE.print(self.summary.rich_table())
+        print_result(self.summary.rich_table())
         log.info("report: %s", self.ctx.layout.report(self.label, ".md"))
