@@ -254,8 +254,8 @@ def _shape_notes(acc: list[dict], runtime: list[dict], sparse: list[dict]) -> li
     rt = {m: {r["views"]: r["ms"] for r in _lookup(runtime, method=m)} for m in METHODS}
     ratios = {n: rt["eig"][n] / rt["ours"][n] for n in rt["ours"]}
     faster = all(r > 1 for r in ratios.values())
-    notes.append(f"- Runtime eig/ours per N: " + ", ".join(f"N={n}: {r:.2f}x" for n, r in sorted(ratios.items()))
-                 + f" (paper, GPU: N=4: 1.46x, N=16: 7.65x, N=64: 3.17x). "
+    notes.append("- Runtime eig/ours per N: " + ", ".join(f"N={n}: {r:.2f}x" for n, r in sorted(ratios.items()))
+                 + " (paper, GPU: N=4: 1.46x, N=16: 7.65x, N=64: 3.17x). "
                  + ("Ours is faster at every N, as in the paper." if faster else
                     "Unlike the paper, ours is not faster at every N here: on CPU, LAPACK's symmetric eigensolver "
                     "on a 3N x 3N matrix is cheap, while ours squares a 4N x 4N matrix t ~ log2 N times in "
@@ -317,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['ls_trans_err_cm']:.2f} | {r['chain_trans_err_cm']:.2f} | {r.get('dense_ms', float('nan')):.0f} |" for r in sparse]
     lines += ["", "## Compared with the paper (supplementary numbers in DESIGN section 4)", *_shape_notes(acc, runtime, sparse), ""]
     level = min({r["trans_noise_cm"] for r in acc if r["sweep"] == "translation"}, key=lambda x: abs(x - 15.0))
-    lines += [f"| N | ours cm (paper) | eig cm (paper) | chain cm (paper) | ours ms (paper) | eig ms (paper) |", "|---|---|---|---|---|---|"]
+    lines += ["| N | ours cm (paper) | eig cm (paper) | chain cm (paper) | ours ms (paper) | eig ms (paper) |", "|---|---|---|---|---|---|"]
     for n in (4, 16, 64):
         if n not in views:
             continue

@@ -16,7 +16,7 @@ from statistics import NormalDist
 
 import numpy as np
 
-from .noise import TILE_SIZE, lattice_hash, noise_tile, smoothstep
+from .noise import lattice_hash, noise_tile, smoothstep
 
 TEXTURE_KINDS = (
     "plaster", "concrete", "wood", "planks", "marble", "brick", "tiles", "wallpaper", "fabric", "terrazzo",
