@@ -5,6 +5,7 @@ Exit codes: 0 all units succeeded, 1 some unit failed (after all others finished
 
 from __future__ import annotations
 
+import atexit
 import enum
 import logging
 from pathlib import Path
@@ -21,6 +22,7 @@ from . import __version__
 from .config import PRESETS, DatasetName, RunConfig
 from .context import RunContext
 from .layout import RunLayout
+from .lock import RunDirBusy, RunDirLock
 from .logs import setup_logging
 from .output import print_result
 from .runner import StageReport, remove_stale_temporaries, run_stage
@@ -128,10 +130,32 @@ def _existing_config(dataset: DatasetName | None, run_dir: Path | None, sequence
     return config
 
 
+_held: list[RunDirLock] = []
+
+
+def _release_lock() -> None:
+    while _held:
+        _held.pop().release()
+
+
+def _hold_lock(run_dir: Path) -> None:
+    """Lock the run directory until the command finishes (released by the OS if the process dies; a lock
+    left by an earlier command of the same process, as in tests, is released first)."""
+    _release_lock()
+    lock = RunDirLock(run_dir)
+    try:
+        lock.acquire()
+    except RunDirBusy as exc:
+        raise _fail(str(exc)) from exc
+    _held.append(lock)
+    atexit.register(lock.release)
+
+
 def _start(config: RunConfig, verbose: bool, command: str) -> RunContext:
     layout = config.layout
     layout.root.mkdir(parents=True, exist_ok=True)
     setup_logging(verbose, layout.logs)
+    _hold_lock(layout.root)
     removed = remove_stale_temporaries(layout)
     if removed:
         log.info("removed %d temporary files left by an interrupted run", removed)
@@ -140,6 +164,7 @@ def _start(config: RunConfig, verbose: bool, command: str) -> RunContext:
 
 
 def _finish(reports: list[StageReport]) -> None:
+    _release_lock()
     failed = {unit: err for r in reports for unit, err in r.failed.items()}
     for report in reports:
         log.info("summary: %s", report.line())
@@ -168,7 +193,7 @@ def ingest(
     ctx = _start(config, verbose, "ingest")
     if not dry_run:
         config.save()
-    _finish([_guard(run_stage, IngestStep(ctx), ctx.layout, force=force, dry_run=dry_run)])
+    _finish([_guard(run_stage, IngestStep(ctx, force=force), ctx.layout, force=force, dry_run=dry_run)])
 
 
 @app.command()
@@ -208,15 +233,18 @@ def evaluate(
     _finish([_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run)])
 
 
-def _trajectory_files(ctx: RunContext, trajectory: Path, sequence: str | None) -> dict[str, Path]:
+def _trajectory_files(ctx: RunContext, trajectory: Path, sequence: str | None) -> dict[str, Path | None]:
     if not trajectory.exists():
         raise InputError(trajectory, "no such trajectory file or folder")
     names = ctx.ingested_sequences()
     if trajectory.is_dir():
-        files = {p.stem: p for p in sorted(trajectory.glob("*.txt")) if p.stem in names}
+        files: dict[str, Path | None] = {p.stem: p for p in sorted(trajectory.glob("*.txt")) if p.stem in names}
         if not files:
             raise InputError(trajectory, f"no <sequence>.txt file for any ingested sequence ({', '.join(names)})")
-        return files
+        missing = [n for n in names if n not in files]
+        if missing:
+            log.warning("%s: no trajectory for %s; evaluated as failures", trajectory, ", ".join(missing))
+        return {n: files.get(n) for n in names}
     if sequence is None:
         if trajectory.stem in names:
             sequence = trajectory.stem
@@ -260,7 +288,7 @@ def annotate(
         config.save()
     reports: list[StageReport] = []
     if StageName.ingest in chosen:
-        reports.append(_guard(run_stage, IngestStep(ctx), ctx.layout, force=force, dry_run=dry_run))
+        reports.append(_guard(run_stage, IngestStep(ctx, force=force), ctx.layout, force=force, dry_run=dry_run))
     log.warning("No pose estimator is installed yet: the SyncMatch stages (features, match, sync, finetune) "
                 "join this plan in a later release, so no poses are estimated. Ground truth can be "
                 "converted with `syncpose export --source gt`.")

@@ -28,13 +28,16 @@ class RunContext:
     def selected(self, name: str) -> bool:
         return not self.config.sequences or name in self.config.sequences
 
-    def ingested_sequences(self) -> list[str]:
-        """Sequences whose ingest succeeded (status ok and a frames manifest), in name order."""
+    def ingested_sequences(self, with_ground_truth: bool = False) -> list[str]:
+        """Sequences whose ingest succeeded (status ok and a frames manifest), in name order; optionally
+        only those with a ground-truth file."""
         path = self.layout.sequences
         if not path.exists():
             return []
         table = read_manifest(path, "sequences")
         ok = table.filter(pc.equal(table["status"], "ok"))
+        if with_ground_truth:
+            ok = ok.filter(ok["has_ground_truth"])
         names = sorted(n for n in ok["name"].to_pylist() if self.selected(n))
         return [n for n in names if self.layout.frames(n).exists()]
 

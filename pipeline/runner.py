@@ -8,8 +8,10 @@ its record written. A failing unit is recorded as failed with its error and the 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import shutil
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -18,6 +20,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from manifests import ManifestError
 from stages.common import InputError
 from stages.common.progress import track
 
@@ -91,6 +94,19 @@ class StageReport:
         return f"{self.stage}: {len(self.written)} written, {len(self.skipped)} skipped, {len(self.failed)} failed"
 
 
+def unplannable_unit(stage: str, sequence: str, error: Exception, qualifier: str | None = None,
+                     params: dict[str, Any] | None = None) -> Unit:
+    """A unit whose inputs could not even be read while planning: it fails with that error when run, so
+    the problem is recorded for this one sequence and the others still run."""
+    text = str(error)
+
+    def work() -> UnitResult:
+        raise error
+
+    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    return Unit(stage, sequence, f"unplannable-{digest}", work, qualifier=qualifier, params=params or {})
+
+
 def unit_state(store: StateStore, unit: Unit) -> str:
     """``done`` (up to date), ``stale`` (inputs or config changed, or outputs gone), ``failed`` or ``pending``."""
     record = store.read(unit.id)
@@ -137,7 +153,7 @@ def _run_unit(unit: Unit, store: StateStore, report: StageReport) -> None:
     faults.checkpoint("before-work")
     try:
         result = unit.work()
-    except InputError as exc:
+    except (InputError, ManifestError) as exc:  # messages already say "<file>: <problem>"
         _record_failure(unit, store, report, str(exc), start)
         return
     except Exception as exc:  # one broken sequence must not stop the others; the error is recorded
@@ -177,11 +193,18 @@ def _write_record(unit: Unit, store: StateStore, status: str, start: float, **fi
 
 
 def remove_stale_temporaries(layout: RunLayout) -> int:
-    """Delete temporary files left by a killed atomic write (``.<name>.<random>.tmp``); returns the count."""
+    """Delete what a killed atomic write leaves behind: ``.<name>.<random>.tmp`` files and folders and
+    ``.<name>.<random>.old`` folders. Call only while holding the run-directory lock. Returns the count."""
+    if not layout.root.exists():
+        return 0
+    leftovers = [p for pattern in (".*.tmp", ".*.old") for p in layout.root.rglob(pattern)]
     count = 0
-    if layout.root.exists():
-        for path in layout.root.rglob(".*.tmp"):
-            if path.is_file():
-                path.unlink(missing_ok=True)
-                count += 1
+    for path in sorted(leftovers, key=lambda p: len(p.parts)):
+        if not path.exists():
+            continue  # inside a folder removed just before
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+        count += 1
     return count

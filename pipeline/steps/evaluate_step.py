@@ -3,16 +3,17 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from pathlib import Path
 
-from manifests import atomic_write_text, read_manifest, to_table, write_manifest
-from stages.common import read_tum_trajectory
+from manifests import ManifestError, atomic_write_text, read_manifest, to_table, write_manifest
+from stages.common import InputError, read_tum_trajectory
 from stages.evaluate import evaluate_trajectory, summarize_evaluations, trajectory_from_poses
 
 from ..context import RunContext, manifest_fingerprint
 from ..output import print_result
 from ..fingerprint import files_fingerprint, fingerprint, to_plain
-from ..runner import Stage, StageReport, Unit, UnitResult
+from ..runner import Stage, StageReport, Unit, UnitResult, unplannable_unit
 from .sources import PoseSource
 
 log = logging.getLogger("syncpose.pipeline")
@@ -22,7 +23,9 @@ class EvaluateStep(Stage):
     """Scores estimates against the ingested ground truth by ETH3D's rules.
 
     The estimate is a pose source of the run (``source``) or, for other tools' outputs, TUM files
-    (``trajectories``: sequence -> file) evaluated under ``label``.
+    (``trajectories``: sequence -> file, or None for a sequence the user has no file for). A sequence
+    without an estimate is evaluated as a failure (ETH3D counts a missing trajectory as one), and a unit
+    that breaks records an error row, so the report never shows an older result.
     """
 
     name = "evaluate"
@@ -31,53 +34,69 @@ class EvaluateStep(Stage):
         self,
         ctx: RunContext,
         source: PoseSource | None = None,
-        trajectories: dict[str, Path] | None = None,
+        trajectories: dict[str, Path | None] | None = None,
         label: str | None = None,
     ) -> None:
         if (source is None) == (trajectories is None):
             raise ValueError("evaluate needs exactly one of a pose source or trajectory files")
         self.ctx = ctx
         self.source = source
-        self.trajectories = {k: Path(v).resolve() for k, v in (trajectories or {}).items()}
+        self.trajectories = {k: None if v is None else Path(v).resolve() for k, v in (trajectories or {}).items()}
         self.label = label or (source.label if source else "external")
         self.params = {"label": self.label, "source": source.label if source else None,
-                       "trajectories": {k: str(v) for k, v in sorted(self.trajectories.items())}}
+                       "trajectories": {k: None if v is None else str(v) for k, v in sorted(self.trajectories.items())}}
         self.summary = None
+        self.planned_names: set[str] = set()
+
+    def _estimate_path(self, sequence: str) -> Path | None:
+        """Where the sequence's estimate is read from; None when it has none."""
+        if self.source is not None:
+            return self.source.path(self.ctx, sequence) if self.source.available(self.ctx, sequence) else None
+        return self.trajectories[sequence]
 
     def plan(self) -> list[Unit]:
         units = []
-        for sequence in self.ctx.ingested_sequences():
-            if self.source is not None and not self.source.available(self.ctx, sequence):
-                continue
+        names = self.ctx.ingested_sequences()
+        for sequence in names:
             if self.source is None and sequence not in self.trajectories:
-                continue
-            units.append(self._unit(sequence))
+                continue  # a single trajectory file was given for another sequence
+            try:
+                units.append(self._unit(sequence))
+            except (ManifestError, InputError, OSError) as exc:
+                units.append(unplannable_unit(self.name, sequence, exc, self.label, self.params))
         if self.source is None:
-            for name in sorted(set(self.trajectories) - {u.sequence for u in units}):
+            for name in sorted(set(self.trajectories) - set(names)):
                 log.warning("%s: trajectory %s names no ingested sequence of this run; not evaluated",
                             name, self.trajectories[name])
+        self.planned_names = {u.sequence for u in units}
+        for unit in units:
+            unit.on_failure = self._record_error(unit.sequence)
         return units
 
     def _unit(self, sequence: str) -> Unit:
         layout = self.ctx.layout
         conf = self.ctx.config.evaluate
-        if self.source is not None:
+        estimate_path = self._estimate_path(sequence)
+        if estimate_path is None:
+            estimate_fp = "missing"
+        elif self.source is not None:
             estimate_fp = self.source.fingerprint(self.ctx, sequence)
         else:
-            estimate_fp = files_fingerprint([self.trajectories[sequence]])
+            estimate_fp = files_fingerprint([estimate_path])
         inputs = {"frames": manifest_fingerprint(layout.frames(sequence)), "estimate": estimate_fp}
         fp = fingerprint(self.name, {"params": self.params, "conf": to_plain(conf)}, inputs)
         out = layout.evaluation(self.label, sequence)
 
         def work() -> UnitResult:
             frames = read_manifest(layout.frames(sequence), "frames")
-            if self.source is not None:
+            estimate = None
+            if estimate_path is not None and self.source is not None:
                 estimate = trajectory_from_poses(self.source.load(self.ctx, sequence, frames))
-                method, pass_, origin = self.source.method, self.source.pass_, str(self.source.path(self.ctx, sequence))
-            else:
-                estimate = read_tum_trajectory(self.trajectories[sequence])
-                method, pass_, origin = self.label, None, str(self.trajectories[sequence])
-            row = evaluate_trajectory(sequence, frames, estimate, method=method, pass_=pass_, source=origin, conf=conf)
+            elif estimate_path is not None:
+                estimate = read_tum_trajectory(estimate_path)
+            method, pass_ = self._method()
+            row = evaluate_trajectory(sequence, frames, estimate, method=method, pass_=pass_,
+                                      source=str(estimate_path) if estimate_path else "", conf=conf)
             write_manifest("evaluations", [row], out, {"fingerprint": fp})
             ate = row.get("ate_se3_cm")
             verdict = "success" if row["success"] else "fail"
@@ -86,11 +105,27 @@ class EvaluateStep(Stage):
 
         return Unit(self.name, sequence, fp, work, qualifier=self.label, params=self.params)
 
+    def _method(self) -> tuple[str, int | None]:
+        return (self.source.method, self.source.pass_) if self.source is not None else (self.label, None)
+
+    def _record_error(self, sequence: str) -> Callable[[str], None]:
+        """on_failure: replace the sequence's evaluation by an error row (a failure in the report)."""
+
+        def record(error: str) -> None:
+            method, pass_ = self._method()
+            row = {"sequence": sequence, "method": method, "pass": pass_, "trajectory": None, "num_frames": 0,
+                   "num_estimated": 0, "success": False, "error": error}
+            write_manifest("evaluations", [row], self.ctx.layout.evaluation(self.label, sequence))
+
+        return record
+
     def finish(self, report: StageReport) -> None:
-        """Gather the label's per-sequence rows into reports/<label>.parquet and .md, and print them."""
-        folder = self.ctx.layout.evaluation(self.label, "x").parent
-        paths = sorted(folder.glob("*.parquet")) if folder.exists() else []
-        rows = [r for p in paths for r in read_manifest(p, "evaluations").to_pylist() if self.ctx.selected(r["sequence"])]
+        """Gather this run's per-sequence rows into reports/<label>.parquet and .md, and print them."""
+        rows = []
+        for sequence in sorted(self.planned_names):
+            path = self.ctx.layout.evaluation(self.label, sequence)
+            if path.exists():
+                rows.extend(read_manifest(path, "evaluations").to_pylist())
         if not rows:
             log.warning("evaluate %s: nothing was evaluated", self.label)
             return

@@ -5,13 +5,13 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from manifests import read_manifest, read_metadata
+from manifests import ManifestError, read_manifest, read_metadata
 from stages.common import InputError
 from stages.export import ExportFormat, export_sequence
 
 from ..context import RunContext, manifest_fingerprint
 from ..fingerprint import fingerprint
-from ..runner import Stage, Unit, UnitResult
+from ..runner import Stage, Unit, UnitResult, unplannable_unit
 from .sources import PoseSource
 
 log = logging.getLogger("syncpose.pipeline")
@@ -29,12 +29,24 @@ class ExportStep(Stage):
 
     def plan(self) -> list[Unit]:
         units = []
-        for sequence in self.ctx.ingested_sequences():
+        names = self.ctx.ingested_sequences(with_ground_truth=self.source.is_ground_truth)
+        if self.source.is_ground_truth:
+            skipped = sorted(set(self.ctx.ingested_sequences()) - set(names))
+            if skipped:
+                log.info("no ground truth to export for %s (withheld, e.g. a test split)", ", ".join(skipped))
+        for sequence in names:
             if not self.source.available(self.ctx, sequence):
                 log.warning("%s: no %s poses; not exported", sequence, self.source.label)
                 continue
-            units.append(self._unit(sequence))
+            try:
+                units.append(self._unit(sequence))
+            except (ManifestError, InputError, OSError) as exc:
+                units.append(unplannable_unit(self.name, sequence, exc, self.qualifier, self.params))
         return units
+
+    @property
+    def qualifier(self) -> str:
+        return f"{self.source.label}-{self.fmt.value}"
 
     def _unit(self, sequence: str) -> Unit:
         layout = self.ctx.layout
@@ -54,4 +66,4 @@ class ExportStep(Stage):
             written = export_sequence(self.fmt, frames, poses, self.out_dir, runtime_s=runtime)
             return UnitResult(list(written), f"{poses.num_rows} poses -> {self.fmt.value}")
 
-        return Unit(self.name, sequence, fp, work, qualifier=f"{self.source.label}-{self.fmt.value}", params=self.params)
+        return Unit(self.name, sequence, fp, work, qualifier=self.qualifier, params=self.params)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
 from pathlib import Path
 
 from manifests import read_manifest, to_table, write_manifest
@@ -13,19 +14,33 @@ from stages.ingest import SequenceRef, discover_sequences, download_eth3d, faile
 from ..context import RunContext
 from ..fingerprint import files_fingerprint, fingerprint, to_plain
 from ..runner import Stage, StageReport, Unit, UnitResult
+from ..state import StateStore
 
 log = logging.getLogger("syncpose.pipeline")
 
-# Files whose size and modification time stand for a sequence's content in its fingerprint.
-SEQUENCE_FILES = ("rgb.txt", "depth.txt", "associated.txt", "calibration.txt", "groundtruth.txt", "rgb", "depth")
+# Files whose sizes and modification times stand for a sequence's content in its fingerprint.
+LIST_FILES = ("rgb.txt", "depth.txt", "associated.txt", "calibration.txt", "groundtruth.txt")
+IMAGE_FOLDERS = ("rgb", "depth")
+
+
+def sequence_files(folder: Path) -> list[Path]:
+    """The list files and every image of a sequence folder (a directory scan: milliseconds per 1,000)."""
+    paths = [folder / name for name in LIST_FILES]
+    for sub in IMAGE_FOLDERS:
+        if (folder / sub).is_dir():
+            with os.scandir(folder / sub) as entries:
+                paths.extend(Path(e.path) for e in entries if e.is_file())
+    return paths
 
 
 class IngestStep(Stage):
     name = "ingest"
 
-    def __init__(self, ctx: RunContext) -> None:
+    def __init__(self, ctx: RunContext, force: bool = False) -> None:
         self.ctx = ctx
+        self.force = force  # also re-renders a demo dataset made with other settings
         self.params = {}
+        self.planned_names: set[str] = set()
 
     @property
     def root(self) -> Path:
@@ -39,29 +54,35 @@ class IngestStep(Stage):
     def prepare(self) -> None:
         preset = self.ctx.config.preset
         if preset.synthesize:
-            from stages.synth import write_demo  # imported here: rendering pulls in open3d
+            from stages.synth import SynthOutputError, write_demo  # imported here: rendering pulls in open3d
 
             log.info("Rendering the synthetic demo dataset into %s (skips what is already there)", self.root)
-            write_demo(self.root, seed=self.ctx.config.seed)
+            try:
+                write_demo(self.root, seed=self.ctx.config.seed, overwrite=self.force)
+            except SynthOutputError as exc:
+                raise InputError(self.root, f"{exc}. The demo in {self.root} was rendered with other settings: "
+                                 "pass --force to re-render it, or another --root for this --seed") from exc
         if preset.download:
             results = download_eth3d(self.root, self.ctx.config.sequences, self.ctx.config.download)
             self.ctx.download_errors = {r.name: r.error or "download failed" for r in results if not r.ok}
 
     def plan(self) -> list[Unit]:
-        refs = discover_sequences(self.ctx.config.preset.reader_kind, self.root, self.ctx.config.sequences)
-        known = {ref.name for ref in refs}
-        units = [self._unit(ref) for ref in refs]
-        # A sequence whose download failed has no folder to discover: it still gets a (failing) unit.
-        for name, error in sorted(self.ctx.download_errors.items()):
-            if name not in known:
-                units.append(self._unit(SequenceRef(name=name, path=self.root / name, split="unknown"), error))
+        failed_downloads = self.ctx.download_errors
+        names = self.ctx.config.sequences
+        wanted = None if names is None else [n for n in names if n not in failed_downloads]
+        refs = [] if wanted == [] else discover_sequences(self.ctx.config.preset.reader_kind, self.root, wanted)
+        units = [self._unit(ref) for ref in refs if ref.name not in failed_downloads]
+        # A sequence whose download failed may have no folder (or half of one): it gets a failing unit.
+        for name, error in sorted(failed_downloads.items()):
+            units.append(self._unit(SequenceRef(name=name, path=self.root / name, split="unknown"), error))
+        self.planned_names = {u.sequence for u in units}
         return units
 
     def _unit(self, ref: SequenceRef, download_error: str | None = None) -> Unit:
         conf = self.ctx.config
         settings = {"dataset": conf.preset.reader_kind, "path": str(ref.path.resolve()), "split": ref.split,
                     "ingest": to_plain(conf.ingest), "download_error": download_error}
-        fp = fingerprint("ingest", settings, {"files": files_fingerprint([ref.path / f for f in SEQUENCE_FILES])})
+        fp = fingerprint("ingest", settings, {"files": files_fingerprint(sequence_files(ref.path))})
         layout = self.ctx.layout
 
         def work() -> UnitResult:
@@ -80,10 +101,22 @@ class IngestStep(Stage):
         return Unit(self.name, ref.name, fp, work, on_failure=on_failure)
 
     def finish(self, report: StageReport) -> None:
-        """Gather every per-sequence row into ``manifests/sequences.parquet`` (sorted by name)."""
-        folder = self.ctx.layout.sequence_row("x").parent
+        """Gather every per-sequence row into ``manifests/sequences.parquet`` (sorted by name).
+
+        Without a ``--sequences`` filter the dataset was discovered whole, so sequences of an earlier run
+        that are no longer there (deleted, or another --root) are dropped with their frames.
+        """
+        layout = self.ctx.layout
+        folder = layout.sequence_row("x").parent
         rows = []
         for path in sorted(folder.glob("*.parquet")) if folder.exists() else []:
+            name = path.stem
+            if self.ctx.config.sequences is None and name not in self.planned_names:
+                log.warning("%s: no longer in %s; dropping it from the run's manifests", name, self.root)
+                layout.frames(name).unlink(missing_ok=True)
+                StateStore(layout).path(f"{self.name}/{name}").unlink(missing_ok=True)
+                path.unlink()
+                continue
             rows.extend(read_manifest(path, "sequences").to_pylist())
         rows.sort(key=lambda r: r["name"])
         digest = hashlib.sha256(repr(rows).encode()).hexdigest()[:16]

@@ -24,3 +24,5 @@ def test_annotate_demo_renders_ingests_and_exports(tmp_path: Path) -> None:
     assert all(report["success"].to_pylist()) and max(report["ate_se3_cm"].to_pylist()) < 1e-6
     code, out = cli("annotate", "--dataset", "demo", "--root", data, "--run-dir", run)
     assert code == 0 and "ingest: 0 written, 3 skipped, 0 failed" in out
+    code, out = cli("annotate", "--dataset", "demo", "--root", data, "--run-dir", run, "--seed", "1")
+    assert code == 2 and "rendered with other settings" in out and "--force" in out

@@ -26,6 +26,11 @@ def test_annotate_eth3d_downloads_then_ingests_and_resumes(tmp_path: Path) -> No
     assert rows["missing_9"]["status"] == "failed" and "download failed" in rows["missing_9"]["error"]
     assert "missing_9_mono.zip" in rows["missing_9"]["error"]
     assert "No pose estimator is installed yet" in out
+    # Naming the sequence whose download fails still ingests the other one.
+    with serve(state) as url:
+        code, out = cli("ingest", "--dataset", "eth3d", "--root", data, "--run-dir", run, "--base-url", url,
+                        "--sequences", "plant_1,missing_9")
+    assert code == 1 and "ingest: 0 written, 1 skipped, 1 failed" in out, out
     # Offline now: the finished sequences need no network, and nothing is redone.
     code, out = cli("annotate", "--dataset", "eth3d", "--root", data, "--run-dir", run,
                     "--base-url", f"http://127.0.0.1:{closed_port()}", "--sequences", "plant_1,table_3")

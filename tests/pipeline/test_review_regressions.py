@@ -1,0 +1,109 @@
+"""Stale results, missing estimates, vanished sequences and unreadable inputs are handled per sequence."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from manifests import read_manifest
+from pipeline.lock import RunDirLock
+
+from .helpers import cli, make_dataset
+
+
+@pytest.fixture
+def ingested(tmp_path: Path) -> tuple[Path, Path]:
+    data, run = make_dataset(tmp_path / "data"), tmp_path / "run"
+    assert cli("ingest", "--dataset", "folder", "--root", data, "--run-dir", run)[0] == 0
+    assert cli("export", "--run-dir", run, "--format", "tum", "--source", "gt")[0] == 0
+    return data, run
+
+
+def _report(run: Path, label: str) -> dict[str, dict]:
+    rows = read_manifest(run / "reports" / f"{label}.parquet", "evaluations").to_pylist()
+    return {r["sequence"]: r for r in rows}
+
+
+def test_a_failed_reevaluation_replaces_the_old_result(ingested: tuple[Path, Path], tmp_path: Path) -> None:
+    _, run = ingested
+    folder = tmp_path / "traj"
+    folder.mkdir()
+    for name in ("seq_a", "seq_b", "seq_c"):
+        (folder / f"{name}.txt").write_text((run / "exports/gt/tum" / f"{name}.txt").read_text())
+    assert cli("evaluate", "--run-dir", run, "--trajectory", folder, "--label", "mine")[0] == 0
+    assert _report(run, "mine")["seq_b"]["success"]
+    broken = folder / "seq_b.txt"
+    lines = broken.read_text().splitlines()
+    broken.write_text("\n".join([lines[0], lines[0], *lines[1:]]) + "\n")  # a repeated timestamp
+    code, out = cli("evaluate", "--run-dir", run, "--trajectory", folder, "--label", "mine")
+    assert code == 1, out
+    row = _report(run, "mine")["seq_b"]
+    assert not row["success"] and str(broken) in row["error"] and "strictly increasing" in row["error"]
+    assert _report(run, "mine")["seq_a"]["success"]
+
+
+def test_a_sequence_without_an_estimate_counts_as_a_failure(ingested: tuple[Path, Path], tmp_path: Path) -> None:
+    _, run = ingested
+    folder = tmp_path / "traj"
+    folder.mkdir()
+    (folder / "seq_a.txt").write_text((run / "exports/gt/tum/seq_a.txt").read_text())
+    code, out = cli("evaluate", "--run-dir", run, "--trajectory", folder, "--label", "partial")
+    assert code == 0, out
+    report = _report(run, "partial")
+    assert sorted(report) == ["seq_a", "seq_b", "seq_c"]
+    assert report["seq_a"]["success"] and not report["seq_b"]["success"]
+    assert report["seq_b"]["error"] == "no estimated poses"
+    assert "1/3 succeeded" in out
+
+
+def test_sequences_gone_from_the_dataset_leave_the_manifests(ingested: tuple[Path, Path]) -> None:
+    import shutil
+
+    data, run = ingested
+    shutil.rmtree(data / "seq_c")
+    code, out = cli("ingest", "--dataset", "folder", "--root", data, "--run-dir", run)
+    assert code == 0, out
+    assert read_manifest(run / "manifests/sequences.parquet", "sequences")["name"].to_pylist() == ["seq_a", "seq_b"]
+    assert not (run / "manifests/frames/seq_c.parquet").exists()
+    assert "seq_c" not in cli("status", "--run-dir", run)[1]
+
+
+def test_an_unreadable_input_manifest_fails_only_its_sequence(ingested: tuple[Path, Path], tmp_path: Path) -> None:
+    _, run = ingested
+    frames = run / "manifests/frames/seq_b.parquet"
+    frames.write_bytes(frames.read_bytes()[:200])
+    code, out = cli("export", "--run-dir", run, "--format", "scannet", "--source", "gt")
+    assert code == 1
+    assert "export: 2 written, 0 skipped, 1 failed" in out and f"{frames}: not a readable Parquet file" in out
+    assert (run / "exports/gt/scannet/seq_a/pose/0.txt").exists()
+
+
+def test_an_image_rewritten_in_place_makes_ingest_run_again(ingested: tuple[Path, Path]) -> None:
+    data, run = ingested
+    image = sorted((data / "seq_a" / "rgb").glob("*.png"))[2]
+    cv2.imwrite(str(image), np.zeros((10, 10, 3), np.uint8))
+    code, out = cli("ingest", "--dataset", "folder", "--root", data, "--run-dir", run)
+    assert code == 1 and "ingest: 0 written, 2 skipped, 1 failed" in out
+    assert f"{image.name} is 10x10" in out
+
+
+def test_a_busy_run_directory_is_refused_and_leftovers_are_cleaned(ingested: tuple[Path, Path]) -> None:
+    data, run = ingested
+    lock = RunDirLock(run)
+    lock.acquire()
+    try:
+        code, out = cli("ingest", "--dataset", "folder", "--root", data, "--run-dir", run)
+        assert code == 2 and "another syncpose command" in out
+    finally:
+        lock.release()
+    leftovers = [run / "exports/gt/tum/.seq_a.txt.x1y2.tmp", run / "exports/gt/.colmap.ab12.tmp", run / ".sparse.zz.old"]
+    leftovers[0].write_text("half")
+    leftovers[1].mkdir()
+    (leftovers[1] / "images.bin").write_bytes(b"half")
+    leftovers[2].mkdir()
+    code, out = cli("ingest", "--dataset", "folder", "--root", data, "--run-dir", run)
+    assert code == 0 and "removed 3 temporary files" in out
+    assert not any(p.exists() for p in leftovers)
