@@ -43,6 +43,13 @@ def _fsync_dir(folder: Path) -> None:
             os.close(fd)
 
 
+def _new_file_mode() -> int:
+    """The mode open() would give a new file under the current umask (0644 under umask 022)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 @contextlib.contextmanager
 def atomic_open(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[BinaryIO]:
     """Open a temporary file beside ``path``; on clean exit fsync it and move it onto ``path``.
@@ -55,6 +62,7 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[Bina
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
+        os.fchmod(fd, _new_file_mode())  # mkstemp makes 0600 files; outputs are meant to be shared
         with os.fdopen(fd, mode, **({"encoding": "utf-8"} if mode == "w" else {})) as handle:
             yield handle  # type: ignore[misc]
             handle.flush()

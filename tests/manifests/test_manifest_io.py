@@ -122,3 +122,14 @@ def test_sigkill_during_write_leaves_the_previous_file_intact(tmp_path: Path) ->
     assert read_manifest(path, "poses").num_rows == 3
     leftovers = [p.name for p in tmp_path.iterdir() if p.name != "p.parquet"]
     assert all(name.startswith(".p.parquet.") and name.endswith(".tmp") for name in leftovers)
+
+
+def test_written_files_get_the_usual_permissions(tmp_path: Path) -> None:
+    old = os.umask(0o022)
+    try:
+        path = write_manifest("poses", _poses_rows(), tmp_path / "p.parquet")
+        text = manifests.atomic_write_text(tmp_path / "t.txt", "x")
+    finally:
+        os.umask(old)
+    assert path.stat().st_mode & 0o777 == 0o644
+    assert text.stat().st_mode & 0o777 == 0o644
