@@ -48,6 +48,12 @@ class StageName(str, enum.Enum):
     evaluate = "evaluate"
 
 
+class ImageCheck(str, enum.Enum):
+    header = "header"
+    decode = "decode"
+    none = "none"
+
+
 class Source(str, enum.Enum):
     poses = "poses"
     gt = "gt"
@@ -61,6 +67,7 @@ ForceOpt = Annotated[bool, typer.Option("--force", help="Re-run units even when 
 DryRunOpt = Annotated[bool, typer.Option("--dry-run", help="Show what would run and what would be skipped; change nothing.")]
 VerboseOpt = Annotated[bool, typer.Option("--verbose", "-v", help="Log debug messages too.")]
 SeedOpt = Annotated[int, typer.Option("--seed", help="Seed for every random choice (same inputs and seed, same outputs).")]
+VerifyOpt = Annotated[Optional[ImageCheck], typer.Option("--verify-images", help="How ingest checks images: 'header' reads each PNG's header and end (fast), 'decode' decodes every image, 'none' only checks they exist. Default: header, or the run's saved setting.")]
 BaseUrlOpt = Annotated[Optional[str], typer.Option("--base-url", help="ETH3D SLAM base URL (for mirrors).")]
 FormatOpt = Annotated[ExportFormat, typer.Option("--format", "-f", help="Export format.")]
 SourceOpt = Annotated[Source, typer.Option("--source", help="Estimated poses of this run, or the dataset's ground truth.")]
@@ -88,7 +95,7 @@ def _run_dir(dataset: DatasetName | None, run_dir: Path | None) -> Path:
 
 
 def _new_config(dataset: DatasetName | None, root: Path | None, run_dir: Path | None, sequences: str | None,
-                seed: int, base_url: str | None) -> RunConfig:
+                seed: int, base_url: str | None, verify_images: ImageCheck | None = None) -> RunConfig:
     """The configuration for a command that ingests: from the options, then the run's saved config."""
     run_dir = _run_dir(dataset, run_dir)
     saved: RunConfig | None = None
@@ -117,6 +124,8 @@ def _new_config(dataset: DatasetName | None, root: Path | None, run_dir: Path | 
         config.ingest, config.download, config.evaluate = saved.ingest, saved.download, saved.evaluate
     if base_url:
         config.download.base_url = base_url
+    if verify_images is not None:
+        config.ingest.verify_images = verify_images.value
     return config
 
 
@@ -186,10 +195,10 @@ def _guard(fn, *args, **kwargs):  # noqa: ANN001, ANN202 - tiny adapter turning 
 def ingest(
     dataset: DatasetOpt = None, root: RootOpt = None, run_dir: RunDirOpt = None, sequences: SequencesOpt = None,
     force: ForceOpt = False, dry_run: DryRunOpt = False, seed: SeedOpt = 0, base_url: BaseUrlOpt = None,
-    verbose: VerboseOpt = False,
+    verify_images: VerifyOpt = None, verbose: VerboseOpt = False,
 ) -> None:
     """Read every sequence (downloading ETH3D or rendering the demo when missing) into manifests."""
-    config = _new_config(dataset, root, run_dir, sequences, seed, base_url)
+    config = _new_config(dataset, root, run_dir, sequences, seed, base_url, verify_images)
     ctx = _start(config, verbose, "ingest")
     if not dry_run:
         config.save()
@@ -271,7 +280,7 @@ def annotate(
     until_stage: Annotated[StageName, typer.Option("--until", help="Last stage to run.")] = StageName.evaluate,
     formats: Annotated[str, typer.Option("--formats", help="Comma-separated export formats.")] = "tum,colmap,nerfstudio,scannet",
     force: ForceOpt = False, dry_run: DryRunOpt = False, seed: SeedOpt = 0, base_url: BaseUrlOpt = None,
-    verbose: VerboseOpt = False,
+    verify_images: VerifyOpt = None, verbose: VerboseOpt = False,
 ) -> None:
     """Run the whole plan for a dataset: ingest, estimate poses, export, evaluate."""
     order = list(StageName)
@@ -282,7 +291,7 @@ def annotate(
         export_formats = [ExportFormat(f.strip()) for f in formats.split(",") if f.strip()]
     except ValueError as exc:
         raise _fail(f"--formats: {exc}") from exc
-    config = _new_config(dataset, root, run_dir, sequences, seed, base_url)
+    config = _new_config(dataset, root, run_dir, sequences, seed, base_url, verify_images)
     ctx = _start(config, verbose, "annotate")
     if not dry_run:
         config.save()

@@ -15,6 +15,7 @@ import numpy as np
 from stages.common import InputError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # the empty IEND chunk (length, type, CRC) every PNG ends with
 # PNG colour type -> (name, channels); palette images decode to 3 channels.
 PNG_COLOUR_TYPES = {0: ("greyscale", 1), 2: ("RGB", 3), 3: ("palette", 3), 4: ("greyscale+alpha", 2), 6: ("RGBA", 4)}
 
@@ -31,7 +32,8 @@ class ImageInfo:
 
 
 def read_png_header(path: Path) -> ImageInfo | None:
-    """The IHDR of a PNG file, or None when the file is not a PNG (no PNG signature).
+    """The IHDR of a PNG file, or None when the file is not a PNG (no PNG signature). Also checks the
+    file's last 12 bytes are the IEND chunk, which catches cut-short files (downloads, copies) cheaply.
 
     Raises:
         InputError: the file cannot be read, is empty, or is a PNG with a broken header.
@@ -39,6 +41,9 @@ def read_png_header(path: Path) -> ImageInfo | None:
     try:
         with open(path, "rb") as handle:
             head = handle.read(33)
+            if head.startswith(PNG_SIGNATURE):
+                handle.seek(max(0, handle.seek(0, 2) - len(PNG_END)))
+                tail = handle.read()
     except OSError as exc:
         raise InputError(path, f"cannot read image: {exc.strerror or exc}") from exc
     if not head:
@@ -47,6 +52,8 @@ def read_png_header(path: Path) -> ImageInfo | None:
         return None
     if len(head) < 33 or head[12:16] != b"IHDR":
         raise InputError(path, "broken PNG: no IHDR header (truncated file?)")
+    if tail != PNG_END:
+        raise InputError(path, "truncated PNG: the file does not end with the IEND chunk")
     width, height, bit_depth, colour_type = struct.unpack(">IIBB", head[16:26])
     if colour_type not in PNG_COLOUR_TYPES or width == 0 or height == 0:
         raise InputError(path, f"broken PNG header: size {width}x{height}, colour type {colour_type}")

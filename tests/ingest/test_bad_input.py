@@ -68,10 +68,18 @@ def test_unreadable_image_is_a_folder(seq: Path) -> None:
     _expect(seq, _rgb(seq, 0), "image is a folder")
 
 
-def test_truncated_png_caught_when_decoding(seq: Path) -> None:
+def test_truncated_png_caught_by_header_check_and_decoding(seq: Path) -> None:
     data = _rgb(seq, 1).read_bytes()
     _rgb(seq, 1).write_bytes(data[: len(data) // 2])
-    _ingest(seq, verify_images="header")  # the header alone is intact: header mode cannot see it
+    _expect(seq, _rgb(seq, 1), "truncated PNG: the file does not end with the IEND chunk", verify_images="header")
+    _expect(seq, _rgb(seq, 1), "truncated PNG", verify_images="decode")
+
+
+def test_corrupt_png_body_caught_only_when_decoding(seq: Path) -> None:
+    data = bytearray(_rgb(seq, 1).read_bytes())
+    data[40:-12] = bytes(len(data) - 52)  # header and IEND intact, compressed pixels zeroed
+    _rgb(seq, 1).write_bytes(bytes(data))
+    _ingest(seq, verify_images="header")  # header mode reads only the ends of the file
     _expect(seq, _rgb(seq, 1), "cannot decode image", verify_images="decode")
 
 
