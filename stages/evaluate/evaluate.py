@@ -145,13 +145,19 @@ def evaluate_trajectory(
     if not np.isfinite(estimate.world_from_cam).all() or not np.isfinite(estimate.timestamps).all():
         return unevaluable("the estimate has NaN or infinite values")
     if estimate.timestamps[-1] < gt_ts[0] or estimate.timestamps[0] > gt_ts[-1]:
-        logger.warning(
-            "%s (%s): estimate timestamps [%.3f, %.3f] do not overlap the ground truth's [%.3f, %.3f]; "
-            "is it in the same clock?", sequence, method, estimate.timestamps[0], estimate.timestamps[-1],
-            gt_ts[0], gt_ts[-1],
+        return unevaluable(
+            f"estimate timestamps [{estimate.timestamps[0]:.3f}, {estimate.timestamps[-1]:.3f}] do not overlap "
+            f"the ground truth's [{gt_ts[0]:.3f}, {gt_ts[-1]:.3f}]; is it in the same clock?"
         )
 
     row["num_estimated"] = count_estimated(estimate.timestamps, gt_ts, conf.match_tolerance_s)
+    if row["num_estimated"] < row["num_frames"]:
+        logger.warning(
+            "%s (%s): %d of %d ground-truth frames have no estimated pose within %.0f ms of their image "
+            "timestamp; they are interpolated or held (penalised) and the sequence cannot be a success",
+            sequence, method, row["num_frames"] - row["num_estimated"], row["num_frames"],
+            1000 * conf.match_tolerance_s,
+        )
     est, _ = interpolate_trajectory(estimate, gt_ts, max_gap=None, hold_ends=True)  # valid everywhere
     gt_pos, est_pos = gt[:, :3, 3], est[:, :3, 3]
 

@@ -2,10 +2,11 @@
 
 AUC rule (ETH3D's ranking, the area under the cumulative SE(3) ATE curve up to a threshold):
     AUC(thr) = sum over the sequences of one method/pass of max(0, thr - ate_se3_cm),
-where a sequence that could not be evaluated (no ATE) contributes 0. Sequences whose ATE is at or
-above the success threshold (10 cm) contribute 0 for every threshold up to it; a sequence with a small
-ATE that lacks some poses (held-pose penalty already in its ATE) contributes its ATE's share but still
-counts as a failure in ``successes``.
+where only complete estimates count (a pose for every ground-truth frame); a sequence that could not
+be evaluated, or whose estimate lacks frames, contributes 0. Its ATE is still reported (with the
+held-pose penalty), but a degenerate estimate -- one pose held for the whole sequence has an ATE equal
+to the spread of the true camera centres, small on sequences that mostly rotate -- must never earn
+more credit than a complete one.
 """
 
 from __future__ import annotations
@@ -62,7 +63,11 @@ class MethodTotals:
 
 
 def _auc(rows: Sequence[SequenceResult], threshold_cm: float) -> float:
-    return float(sum(max(0.0, threshold_cm - r.ate_se3_cm) for r in rows if r.ate_se3_cm is not None))
+    return float(sum(
+        max(0.0, threshold_cm - r.ate_se3_cm)
+        for r in rows
+        if r.ate_se3_cm is not None and r.num_frames > 0 and r.num_estimated == r.num_frames
+    ))
 
 
 def _fmt(value: float | None, digits: int = 2) -> str:

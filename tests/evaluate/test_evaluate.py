@@ -205,3 +205,20 @@ def test_frames_of_another_sequence_are_a_caller_error(tmp_path: Path, truth: np
     frames = make_frames(tmp_path, truth, sequence="seq_b")
     with pytest.raises(ValueError, match="seq_b"):
         _evaluate(frames, Trajectory(_ts(frames), truth))
+
+
+def test_estimate_in_another_clock_is_not_evaluated(tmp_path: Path, truth: np.ndarray) -> None:
+    frames = make_frames(tmp_path, truth)
+    row = _evaluate(frames, Trajectory(_ts(frames) + 1000.0, truth))
+    assert row["ate_se3_cm"] is None and not row["success"]
+    assert "do not overlap" in row["error"] and "same clock" in row["error"]
+
+
+def test_a_single_held_pose_earns_no_auc(tmp_path: Path, truth: np.ndarray) -> None:
+    from stages.evaluate import summarize_evaluations
+
+    frames = make_frames(tmp_path, truth)
+    single = _evaluate(frames, Trajectory(_ts(frames)[:1], truth[:1]))
+    assert single["num_estimated"] == 1 and not single["success"] and single["ate_se3_cm"] is not None
+    summary = summarize_evaluations(to_table("evaluations", [single]), thresholds_cm=(1e6,))
+    assert summary.auc == {1e6: 0.0}

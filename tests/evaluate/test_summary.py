@@ -38,9 +38,9 @@ def test_counts_and_auc(table) -> None:
     assert summary.num_sequences == 5
     assert summary.evaluated == 4
     assert summary.successes == 2
-    # 2 cm: 1.0 (sofa) + 0 + 0 + 1.5 (plant) ; 8 cm: 7 + 3 + 0 + 7.5 ; the unevaluated one adds 0.
-    assert summary.auc == {2.0: pytest.approx(2.5), 8.0: pytest.approx(17.5)}
-    assert summarize_evaluations(table, thresholds_cm=(30.0,)).auc == {30.0: pytest.approx(29 + 25 + 5 + 29.5)}
+    # 2 cm: 1.0 (sofa) + 0 ; 8 cm: 7 + 3 ; the incomplete (plant) and unevaluated ones add 0.
+    assert summary.auc == {2.0: pytest.approx(1.0), 8.0: pytest.approx(10.0)}
+    assert summarize_evaluations(table, thresholds_cm=(30.0,)).auc == {30.0: pytest.approx(29 + 25 + 5)}
     assert [r.status for r in summary.rows] == ["fail", "error", "fail", "ok", "ok"]  # sorted by sequence
 
 
@@ -49,7 +49,7 @@ def test_markdown_has_every_sequence_and_the_auc(table) -> None:
     for seq in ("sofa_1", "table_3", "large_loop", "plant_2", "mannequin"):
         assert f"| {seq} |" in md
     assert "AUC@2cm" in md and "AUC@8cm" in md
-    assert "| 2.50 | 17.50 |" in md
+    assert "| 1.00 | 10.00 |" in md
     assert "| large_loop | syncmatch (pass 1) | 100 | 100 | 25.00 | 22.50 |" in md
     assert "error: no estimated poses" in md
     assert "| syncmatch (pass 1) | 5 | 4 | 2 |" in md
@@ -59,7 +59,7 @@ def test_rich_table_renders(table) -> None:
     out = io.StringIO()
     Console(file=out, width=200).print(summarize_evaluations(table).rich_table())
     text = out.getvalue()
-    assert "large_loop" in text and "AUC@8cm 17.50" in text and "2/5 succeeded" in text
+    assert "large_loop" in text and "AUC@8cm 10.00" in text and "2/5 succeeded" in text
 
 
 def test_several_methods_are_summarised_apart(table) -> None:
