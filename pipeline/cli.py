@@ -13,7 +13,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from manifests import ManifestError
+from manifests import ManifestError, read_manifest
 from stages.common import InputError
 from stages.export import ExportFormat
 from stages.ingest import DownloadConfig, DownloadError, download_eth3d
@@ -21,7 +21,7 @@ from stages.ingest import DownloadConfig, DownloadError, download_eth3d
 from . import __version__
 from .config import PRESETS, DatasetName, RunConfig
 from .context import RunContext
-from .layout import RunLayout
+from .layout import RunLayout, safe_name
 from .lock import RunDirBusy, RunDirLock
 from .logs import setup_logging
 from .output import print_result
@@ -95,7 +95,8 @@ def _run_dir(dataset: DatasetName | None, run_dir: Path | None) -> Path:
 
 
 def _new_config(dataset: DatasetName | None, root: Path | None, run_dir: Path | None, sequences: str | None,
-                seed: int, base_url: str | None, verify_images: ImageCheck | None = None) -> RunConfig:
+                seed: int, base_url: str | None, verify_images: ImageCheck | None = None,
+                force: bool = False) -> RunConfig:
     """The configuration for a command that ingests: from the options, then the run's saved config."""
     run_dir = _run_dir(dataset, run_dir)
     saved: RunConfig | None = None
@@ -111,6 +112,9 @@ def _new_config(dataset: DatasetName | None, root: Path | None, run_dir: Path | 
     if saved is not None and saved.dataset != dataset.value:
         raise _fail(f"{run_dir} holds a {saved.dataset!r} run; use another --run-dir for {dataset.value!r}")
     preset = PRESETS[dataset]
+    if root is not None and saved is not None and str(root.resolve()) != saved.root and not force:
+        raise _fail(f"{run_dir} was made from {saved.root}, not {root.resolve()}: use another --run-dir, "
+                    "or --force to point this run at the new root (its old sequences are dropped)")
     if root is None:
         if saved is not None:
             root = Path(saved.root)
@@ -136,6 +140,19 @@ def _existing_config(dataset: DatasetName | None, run_dir: Path | None, sequence
     except (OSError, ValueError) as exc:
         raise _fail(str(exc)) from exc
     config.sequences = _split(sequences)
+    if config.sequences and config.layout.sequences.exists():
+        try:
+            rows = read_manifest(config.layout.sequences, "sequences").to_pylist()
+        except ManifestError as exc:
+            raise _fail(str(exc)) from exc
+        known = {r["name"]: r for r in rows}
+        unknown = [n for n in config.sequences if n not in known]
+        if unknown:
+            raise _fail(f"unknown sequence(s) {', '.join(unknown)} in {config.layout.sequences}; "
+                        f"available: {', '.join(sorted(known))}")
+        for name in config.sequences:
+            if known[name]["status"] != "ok":
+                log.warning("%s: its ingest failed (%s); nothing to do for it", name, known[name]["error"])
     return config
 
 
@@ -160,14 +177,18 @@ def _hold_lock(run_dir: Path) -> None:
     atexit.register(lock.release)
 
 
-def _start(config: RunConfig, verbose: bool, command: str) -> RunContext:
+def _start(config: RunConfig, verbose: bool, command: str, dry_run: bool = False) -> RunContext:
+    """Logging, the run-directory lock and clean-up of an interrupted run; a dry run touches nothing."""
     layout = config.layout
-    layout.root.mkdir(parents=True, exist_ok=True)
-    setup_logging(verbose, layout.logs)
-    _hold_lock(layout.root)
-    removed = remove_stale_temporaries(layout)
-    if removed:
-        log.info("removed %d temporary files left by an interrupted run", removed)
+    if dry_run:
+        setup_logging(verbose)
+    else:
+        layout.root.mkdir(parents=True, exist_ok=True)
+        setup_logging(verbose, layout.logs)
+        _hold_lock(layout.root)
+        removed = remove_stale_temporaries(layout.root)
+        if removed:
+            log.info("removed %d temporary files left by an interrupted run", removed)
     log.info("syncpose %s %s: dataset %s, root %s, run dir %s", __version__, command, config.dataset, config.root, layout.root)
     return RunContext(config)
 
@@ -198,11 +219,10 @@ def ingest(
     verify_images: VerifyOpt = None, verbose: VerboseOpt = False,
 ) -> None:
     """Read every sequence (downloading ETH3D or rendering the demo when missing) into manifests."""
-    config = _new_config(dataset, root, run_dir, sequences, seed, base_url, verify_images)
-    ctx = _start(config, verbose, "ingest")
-    if not dry_run:
-        config.save()
-    _finish([_guard(run_stage, IngestStep(ctx, force=force), ctx.layout, force=force, dry_run=dry_run)])
+    config = _new_config(dataset, root, run_dir, sequences, seed, base_url, verify_images, force)
+    ctx = _start(config, verbose, "ingest", dry_run)
+    _finish([_guard(run_stage, IngestStep(ctx, force=force), ctx.layout, force=force, dry_run=dry_run,
+                    on_planned=config.save)])
 
 
 @app.command()
@@ -213,12 +233,15 @@ def export(
     verbose: VerboseOpt = False,
 ) -> None:
     """Write poses as TUM (ETH3D submission), COLMAP, nerfstudio or ScanNet files."""
+    if out is not None and out.exists() and not out.is_dir():
+        raise _fail(f"{out}: --out is a file; pass a folder")
     config = _existing_config(dataset, run_dir, sequences)
-    ctx = _start(config, verbose, "export")
+    ctx = _start(config, verbose, "export", dry_run)
     pose_source = _guard(resolve_source, ctx, source.value, poses)
     step = ExportStep(ctx, format, pose_source, out)
     report = _guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run)
-    log.info("exported to %s", step.out_dir)
+    if not dry_run:
+        log.info("exported to %s", step.out_dir)
     _finish([report])
 
 
@@ -233,7 +256,7 @@ def evaluate(
 ) -> None:
     """Score estimates by ETH3D's rules (ATE RMSE after SE(3)/Sim(3) alignment, RPE, success, AUC)."""
     config = _existing_config(dataset, run_dir, sequences)
-    ctx = _start(config, verbose, "evaluate")
+    ctx = _start(config, verbose, "evaluate", dry_run)
     if trajectory is not None:
         files = _guard(_trajectory_files, ctx, trajectory, sequence)
         step = EvaluateStep(ctx, trajectories=files, label=label or f"file-{trajectory.stem}")
@@ -254,6 +277,9 @@ def _trajectory_files(ctx: RunContext, trajectory: Path, sequence: str | None) -
         if missing:
             log.warning("%s: no trajectory for %s; evaluated as failures", trajectory, ", ".join(missing))
         return {n: files.get(n) for n in names}
+    if sequence is not None and sequence not in names:
+        raise InputError(trajectory, f"--sequence {sequence!r} is not an ingested sequence of this run "
+                         f"({', '.join(names)})")
     if sequence is None:
         if trajectory.stem in names:
             sequence = trajectory.stem
@@ -291,13 +317,14 @@ def annotate(
         export_formats = [ExportFormat(f.strip()) for f in formats.split(",") if f.strip()]
     except ValueError as exc:
         raise _fail(f"--formats: {exc}") from exc
-    config = _new_config(dataset, root, run_dir, sequences, seed, base_url, verify_images)
-    ctx = _start(config, verbose, "annotate")
-    if not dry_run:
-        config.save()
+    config = _new_config(dataset, root, run_dir, sequences, seed, base_url, verify_images, force)
+    ctx = _start(config, verbose, "annotate", dry_run)
     reports: list[StageReport] = []
     if StageName.ingest in chosen:
-        reports.append(_guard(run_stage, IngestStep(ctx, force=force), ctx.layout, force=force, dry_run=dry_run))
+        reports.append(_guard(run_stage, IngestStep(ctx, force=force), ctx.layout, force=force, dry_run=dry_run,
+                              on_planned=config.save))
+    elif not dry_run:
+        config.save()
     log.warning("No pose estimator is installed yet: the SyncMatch stages (features, match, sync, finetune) "
                 "join this plan in a later release, so no poses are estimated. Ground truth can be "
                 "converted with `syncpose export --source gt`.")
@@ -338,6 +365,13 @@ def synth(
         return
     if out is None:
         raise _fail("pass --out DIR")
+    if out.exists() and not out.is_dir():
+        raise _fail(f"{out}: --out is a file; pass a folder")
+    if prefix is not None:
+        try:
+            safe_name(prefix)
+        except ValueError as exc:
+            raise _fail(f"--prefix: {exc}; it names sequence folders inside --out") from exc
     setup_logging(verbose, out / ".logs")
     if not suite and family not in FAMILIES:
         raise _fail(f"--family {family!r}: unknown; choose from {', '.join(FAMILIES)}")

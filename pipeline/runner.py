@@ -119,13 +119,25 @@ def unit_state(store: StateStore, unit: Unit) -> str:
     return "done"
 
 
-def run_stage(stage: Stage, layout: RunLayout, force: bool = False, dry_run: bool = False) -> StageReport:
-    """Run every unit of ``stage`` that is not already done; never stops at a failing unit."""
+def run_stage(
+    stage: Stage,
+    layout: RunLayout,
+    force: bool = False,
+    dry_run: bool = False,
+    on_planned: Callable[[], object] | None = None,
+) -> StageReport:
+    """Run every unit of ``stage`` that is not already done; never stops at a failing unit.
+
+    ``on_planned`` runs once the inputs proved readable (after ``plan``), before any unit: the CLI saves
+    the run's configuration there, so a mistyped command leaves no configuration behind.
+    """
     store = StateStore(layout)
     log.info("%s config: %s", stage.name, json.dumps(to_plain(stage.effective_config()), sort_keys=True))
     if not dry_run:
         stage.prepare()
     units = stage.plan()
+    if on_planned is not None and not dry_run:
+        on_planned()
     report = StageReport(stage.name, planned=[u.id for u in units])
     todo: list[Unit] = []
     for unit in units:
@@ -192,12 +204,13 @@ def _write_record(unit: Unit, store: StateStore, status: str, start: float, **fi
     return seconds
 
 
-def remove_stale_temporaries(layout: RunLayout) -> int:
-    """Delete what a killed atomic write leaves behind: ``.<name>.<random>.tmp`` files and folders and
-    ``.<name>.<random>.old`` folders. Call only while holding the run-directory lock. Returns the count."""
-    if not layout.root.exists():
+def remove_stale_temporaries(folder: Path) -> int:
+    """Delete what a killed atomic write leaves below ``folder``: ``.<name>.<random>.tmp`` files and
+    folders and ``.<name>.<random>.old`` folders. Call only while holding the run-directory lock (a
+    running command's temporaries look the same). Returns the count."""
+    if not folder.exists():
         return 0
-    leftovers = [p for pattern in (".*.tmp", ".*.old") for p in layout.root.rglob(pattern)]
+    leftovers = [p for pattern in (".*.tmp", ".*.old") for p in folder.rglob(pattern)]
     count = 0
     for path in sorted(leftovers, key=lambda p: len(p.parts)):
         if not path.exists():

@@ -65,6 +65,14 @@ def unit_states(ctx: RunContext) -> dict[str, dict[str, tuple[str, str | None]]]
     for unit_id, unit in planned.items():
         column = " ".join(unit_id.split("/")[:-1])
         table.setdefault(column, {}).setdefault(unit.sequence, ("pending", None))
+    # Downstream units read the manifests ingest wrote; while a sequence's ingest is not done, what they
+    # produced from it is out of date too.
+    for sequence, (state, _) in table.get("ingest", {}).items():
+        if state == "done":
+            continue
+        for column, cells in table.items():
+            if column != "ingest" and cells.get(sequence, ("", None))[0] == "done":
+                cells[sequence] = ("stale", f"ingest is {state}")
     return table
 
 

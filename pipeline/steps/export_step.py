@@ -11,7 +11,7 @@ from stages.export import ExportFormat, export_sequence
 
 from ..context import RunContext, manifest_fingerprint
 from ..fingerprint import fingerprint
-from ..runner import Stage, Unit, UnitResult, unplannable_unit
+from ..runner import Stage, Unit, UnitResult, remove_stale_temporaries, unplannable_unit
 from .sources import PoseSource
 
 log = logging.getLogger("syncpose.pipeline")
@@ -26,6 +26,12 @@ class ExportStep(Stage):
         self.source = source
         self.out_dir = (out_dir or ctx.layout.export_dir(source.label, self.fmt.value)).resolve()
         self.params = {"format": self.fmt.value, "source": source.label, "out": str(self.out_dir)}
+
+    def prepare(self) -> None:
+        """An --out folder outside the run directory gets the leftovers of a killed export removed too."""
+        removed = remove_stale_temporaries(self.out_dir)
+        if removed:
+            log.info("%s: removed %d temporary files left by an interrupted export", self.out_dir, removed)
 
     def plan(self) -> list[Unit]:
         units = []

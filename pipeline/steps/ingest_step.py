@@ -71,6 +71,11 @@ class IngestStep(Stage):
         names = self.ctx.config.sequences
         wanted = None if names is None else [n for n in names if n not in failed_downloads]
         refs = [] if wanted == [] else discover_sequences(self.ctx.config.preset.reader_kind, self.root, wanted)
+        run_dir = self.ctx.layout.root.resolve()
+        inside = [r for r in refs if run_dir == r.path.resolve() or r.path.resolve() in run_dir.parents]
+        for ref in inside:
+            log.info("Skipping %s: it holds this run directory (%s), not a sequence", ref.path, run_dir)
+        refs = [r for r in refs if r not in inside]
         units = [self._unit(ref) for ref in refs if ref.name not in failed_downloads]
         # A sequence whose download failed may have no folder (or half of one): it gets a failing unit.
         for name, error in sorted(failed_downloads.items()):

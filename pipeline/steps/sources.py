@@ -66,9 +66,14 @@ def resolve_source(ctx: RunContext, source: str, label: str | None) -> PoseSourc
     """``source`` "gt" or "poses"; for poses, ``label`` or else the newest label present."""
     if source == GT:
         return PoseSource(GT)
-    if label:
-        return PoseSource(label)
     labels = pose_labels(ctx)
+    if label:
+        if label not in labels:
+            raise FileNotFoundError(
+                f"{ctx.layout.manifests / 'poses' / label}: no such poses label; "
+                f"available: {', '.join(labels) if labels else 'none (use --source gt for ground truth)'}"
+            )
+        return PoseSource(label)
     if not labels:
         raise FileNotFoundError(
             f"{ctx.layout.manifests / 'poses'}: no estimated poses in this run directory "

@@ -64,4 +64,4 @@ def export_sequence(
         return write_colmap(posed, out_dir)
     if fmt is ExportFormat.NERFSTUDIO:
         return write_nerfstudio(posed, out_dir)
-    return write_scannet(posed, out_dir)
+    return write_scannet(posed, out_dir, frame_indices=frames.column("index").to_pylist())

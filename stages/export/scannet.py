@@ -8,6 +8,7 @@ colour, so the depth intrinsics equal the colour ones and both extrinsics are th
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +33,12 @@ def intrinsic_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return K
 
 
-def write_scannet(posed: PosedFrames, out_dir: Path) -> list[Path]:
+def write_scannet(posed: PosedFrames, out_dir: Path, frame_indices: Sequence[int] = ()) -> list[Path]:
     """Write the ScanNet pose and intrinsic files for the posed frames; returns the files written.
+
+    Every frame of ``frame_indices`` (all frames of the sequence) gets ``pose/<i>.txt``: frames without
+    a pose get a matrix of ``-inf``, as ScanNet marks its invalid poses, so loaders that walk 0..N-1 keep
+    their frames aligned.
 
     Raises:
         ValueError: the frames do not share one set of intrinsics (ScanNet has one file per scene).
@@ -44,10 +49,12 @@ def write_scannet(posed: PosedFrames, out_dir: Path) -> list[Path]:
         raise ValueError(f"{posed.sequence}: frames have different intrinsics; the ScanNet layout holds one set")
     written = []
     # The pose folder is replaced as a whole, so poses of an earlier export cannot linger.
+    poses = {int(i): T for i, T in zip(posed.frame_index, posed.world_from_cam)}
+    invalid = np.full((4, 4), -np.inf)
     with atomic_dir(seq_dir / "pose") as tmp:
-        for index, world_from_cam in zip(posed.frame_index, posed.world_from_cam):
-            atomic_write_text(tmp / f"{int(index)}.txt", format_matrix(world_from_cam))
-            written.append(seq_dir / "pose" / f"{int(index)}.txt")
+        for index in sorted(set(poses) | {int(i) for i in frame_indices}):
+            atomic_write_text(tmp / f"{index}.txt", format_matrix(poses.get(index, invalid)))
+            written.append(seq_dir / "pose" / f"{index}.txt")
     if len(posed):
         K = format_matrix(intrinsic_matrix(*intrinsics[0, 2:]))
         identity = format_matrix(np.eye(4))

@@ -88,7 +88,7 @@ def _pairs_by_timestamp(folder: Path, max_dt: float) -> list[_FramePair]:
         )
     unpaired = len(rgb) - len(pairs)
     if unpaired:
-        logger.info("%s: %d of %d rgb images have no depth within %.0f ms", folder.name, unpaired, len(rgb), max_dt * 1000)
+        logger.warning("%s: %d of %d rgb images have no depth within %.0f ms", folder.name, unpaired, len(rgb), max_dt * 1000)
     return [
         _FramePair(
             rgb[i].timestamp,

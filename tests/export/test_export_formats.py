@@ -152,23 +152,27 @@ def test_scannet_round_trip(scene, tmp_path: Path) -> None:
     frames, poses, truth, keep = scene
     written = export_sequence(ExportFormat.SCANNET, frames, poses, tmp_path / "out")
     seq = tmp_path / "out" / "seq_a"
-    assert sorted(p.name for p in (seq / "pose").iterdir()) == sorted(f"{i}.txt" for i in keep)
-    for i in keep:
-        np.testing.assert_allclose(np.loadtxt(seq / "pose" / f"{i}.txt"), truth[i], atol=TOL)
+    # every frame has a pose file; frames without a pose hold -inf, as ScanNet marks invalid poses
+    assert sorted(p.name for p in (seq / "pose").iterdir()) == sorted(f"{i}.txt" for i in range(frames.num_rows))
+    for i in range(frames.num_rows):
+        expected = truth[i] if i in keep else np.full((4, 4), -np.inf)
+        np.testing.assert_allclose(np.loadtxt(seq / "pose" / f"{i}.txt"), expected, atol=TOL)
     fx, fy, cx, cy = INTRINSICS
     K = np.array([[fx, 0, cx, 0], [0, fy, cy, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
     np.testing.assert_allclose(np.loadtxt(seq / "intrinsic" / "intrinsic_color.txt"), K)
     np.testing.assert_allclose(np.loadtxt(seq / "intrinsic" / "intrinsic_depth.txt"), K)
     np.testing.assert_allclose(np.loadtxt(seq / "intrinsic" / "extrinsic_depth.txt"), np.eye(4))
     np.testing.assert_allclose(np.loadtxt(seq / "intrinsic" / "extrinsic_color.txt"), np.eye(4))
-    assert all(p.is_file() for p in written) and len(written) == len(keep) + 4
+    assert all(p.is_file() for p in written) and len(written) == frames.num_rows + 4
 
 
 def test_scannet_reexport_removes_stale_poses(scene, tmp_path: Path) -> None:
     frames, poses, truth, _ = scene
     export_sequence(ExportFormat.SCANNET, frames, poses, tmp_path)
     export_sequence(ExportFormat.SCANNET, frames, make_poses(frames, truth, keep=[1, 2]), tmp_path)
-    assert sorted(p.name for p in (tmp_path / "seq_a" / "pose").iterdir()) == ["1.txt", "2.txt"]
+    pose_dir = tmp_path / "seq_a" / "pose"
+    valid = sorted(p.name for p in pose_dir.iterdir() if np.isfinite(np.loadtxt(p)).all())
+    assert valid == ["1.txt", "2.txt"]
 
 
 def test_scannet_refuses_per_frame_intrinsics(tmp_path: Path) -> None:

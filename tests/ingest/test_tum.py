@@ -62,7 +62,10 @@ def test_synthetic_tum_sequence(tmp_path: Path, caplog: pytest.LogCaptureFixture
     folder = write_tum_sequence(tmp_path, "rgbd_dataset_freiburg3_fake", rgb_ts, depth_ts, gt_ts)
     with caplog.at_level(logging.WARNING, logger="syncpose.ingest"):
         out = _ingest(folder)
-    assert not caplog.records  # fr3 images are undistorted: no warning
+    # fr3 images are undistorted: the only warning is the rgb image left without depth
+    assert [r.getMessage() for r in caplog.records] == [
+        "rgbd_dataset_freiburg3_fake: 1 of 6 rgb images have no depth within 20 ms"
+    ]
     assert out.sequence["num_frames"] == 5 and out.sequence["has_ground_truth"]
     assert (out.sequence["fx"], out.sequence["fy"], out.sequence["cx"], out.sequence["cy"]) == TUM_INTRINSICS[3]
     np.testing.assert_allclose(out.frames.column("timestamp").to_numpy(), np.delete(rgb_ts, 2))

@@ -107,3 +107,59 @@ def test_a_busy_run_directory_is_refused_and_leftovers_are_cleaned(ingested: tup
     code, out = cli("ingest", "--dataset", "folder", "--root", data, "--run-dir", run)
     assert code == 0 and "removed 3 temporary files" in out
     assert not any(p.exists() for p in leftovers)
+
+
+def test_typos_and_wrong_paths_are_usage_errors(ingested: tuple[Path, Path], tmp_path: Path) -> None:
+    data, run = ingested
+    a_file = tmp_path / "afile.txt"
+    a_file.write_text("x")
+    cases = [
+        (("export", "--run-dir", run, "--format", "tum", "--source", "gt", "--sequences", "nope"), "unknown sequence(s) nope"),
+        (("export", "--run-dir", run, "--poses", "bogus-pass1"), "no such poses label"),
+        (("export", "--run-dir", run, "--source", "gt", "--out", a_file), "--out is a file"),
+        (("evaluate", "--run-dir", run, "--trajectory", run / "exports/gt/tum/seq_a.txt", "--sequence", "seq_A"), "not an ingested sequence"),
+        (("synth", "--out", a_file), "--out is a file"),
+        (("synth", "--out", tmp_path / "s", "--prefix", "../escape"), "--prefix"),
+        (("ingest", "--dataset", "folder", "--root", tmp_path, "--run-dir", run), "was made from"),
+    ]
+    for args, message in cases:
+        code, out = cli(*args)
+        assert code == 2 and message in out, (args, out)
+    assert not (tmp_path / "escape_00").exists()
+
+
+def test_a_failed_first_ingest_saves_no_configuration(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    assert cli("ingest", "--dataset", "tum", "--root", tmp_path / "typo", "--run-dir", run)[0] == 2
+    assert not (run / "config.json").exists()
+    data = make_dataset(tmp_path / "data")
+    assert cli("ingest", "--dataset", "folder", "--root", data, "--run-dir", run)[0] == 0
+
+
+def test_status_marks_downstream_work_stale_when_ingest_is(ingested: tuple[Path, Path]) -> None:
+    data, run = ingested
+    gt = data / "seq_a" / "groundtruth.txt"
+    gt.write_text(gt.read_text() + "\n")
+    out = cli("status", "--run-dir", run)[1]
+    row = next(line for line in out.splitlines() if "seq_a" in line)
+    cells = [c.strip() for c in row.split("│")[2:-1]]
+    assert cells == ["stale", "stale: ingest is stale"]  # ingest, and the export made from its old manifest
+
+
+def test_a_run_directory_inside_the_root_is_not_a_sequence(tmp_path: Path) -> None:
+    data = make_dataset(tmp_path / "data")
+    code, out = cli("ingest", "--dataset", "folder", "--root", data, "--run-dir", data / "runs" / "mine")
+    assert code == 0, out
+    names = read_manifest(data / "runs/mine/manifests/sequences.parquet", "sequences")["name"].to_pylist()
+    assert names == ["seq_a", "seq_b", "seq_c"]
+
+
+def test_export_cleans_leftovers_of_a_killed_export_in_its_out_folder(ingested: tuple[Path, Path], tmp_path: Path) -> None:
+    _, run = ingested
+    out = tmp_path / "elsewhere"
+    leftover = out / "seq_a" / ".pose.829wa6gu.tmp"
+    leftover.mkdir(parents=True)
+    (leftover / ".21.txt.abc.tmp").write_text("half")
+    code, log = cli("export", "--run-dir", run, "--format", "scannet", "--source", "gt", "--out", out)
+    assert code == 0, log
+    assert not leftover.exists() and (out / "seq_a" / "pose" / "0.txt").exists()
