@@ -103,7 +103,7 @@ def read_tum_trajectory(path: str | os.PathLike[str]) -> Trajectory:
         text = path.read_text(encoding="utf-8", errors="strict")
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(path, f"cannot read trajectory: {exc}") from exc
-    stamps, values = [], []
+    stamps, values, line_numbers = [], [], []
     for lineno, line in enumerate(text.splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
@@ -122,12 +122,15 @@ def read_tum_trajectory(path: str | os.PathLike[str]) -> Trajectory:
             raise InputError(path, f"line {lineno}: quaternion norm {norm:.4f} is not 1")
         stamps.append(numbers[0])
         values.append(numbers[1:])
+        line_numbers.append(lineno)
     if not stamps:
         raise InputError(path, "no poses in trajectory file")
     ts = np.asarray(stamps)
     bad = np.flatnonzero(np.diff(ts) <= 0)
     if len(bad):
-        raise InputError(path, f"timestamps not strictly increasing at entry {bad[0] + 2} ({ts[bad[0]]} then {ts[bad[0] + 1]})")
+        k = int(bad[0])
+        raise InputError(path, f"line {line_numbers[k + 1]}: timestamps not strictly increasing "
+                         f"({ts[k]} on line {line_numbers[k]}, then {ts[k + 1]})")
     return Trajectory(ts, pose_from_tum(np.asarray(values)))
 
 

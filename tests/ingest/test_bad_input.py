@@ -238,4 +238,4 @@ def test_unsorted_ground_truth(seq: Path) -> None:
     lines = (seq / "groundtruth.txt").read_text().splitlines()
     lines[3], lines[4] = lines[4], lines[3]  # two header lines first
     (seq / "groundtruth.txt").write_text("\n".join(lines) + "\n")
-    _expect(seq, seq / "groundtruth.txt", "timestamps not strictly increasing")
+    _expect(seq, seq / "groundtruth.txt", "line 5: timestamps not strictly increasing")
