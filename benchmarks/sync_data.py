@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from syncmatch.geometry import axis_angle_to_matrix, make_transform, random_rotation, relative_transforms
+from syncmatch.geometry import axis_angle_to_matrix, make_transform, random_rotation, random_walk_poses, relative_transforms
 
 
 def scene_poses(num_views: int, generator: torch.Generator) -> torch.Tensor:
@@ -19,14 +19,7 @@ def scene_poses(num_views: int, generator: torch.Generator) -> torch.Tensor:
 
 def video_poses(num_views: int, generator: torch.Generator, step_deg: float = 2.0, step_m: float = 0.03) -> torch.Tensor:
     """A random-walk camera path (for the long-sequence study). -> [N x 4 x 4]"""
-    steps = make_transform(
-        random_rotation((num_views - 1,), step_deg, generator),
-        torch.randn(num_views - 1, 3, generator=generator, dtype=torch.float64) * step_m,
-    )
-    poses = [torch.eye(4, dtype=torch.float64)]
-    for k in range(num_views - 1):
-        poses.append(poses[-1] @ steps[k])
-    return torch.stack(poses)
+    return random_walk_poses(num_views, generator, step_deg, step_m)
 
 
 def perturbation(count: int, rot_deg: float, trans_m: float, generator: torch.Generator) -> torch.Tensor:

@@ -93,6 +93,21 @@ def random_rotation(
     return axis_angle_to_matrix(axis * angle * math.radians(max_angle_deg))
 
 
+def random_walk_poses(
+    num_views: int, generator: torch.Generator | None = None, step_deg: float = 3.0, step_m: float = 0.05
+) -> torch.Tensor:
+    """A video-like camera path: each step turns by up to ``step_deg`` and moves by a Gaussian of
+    ``step_m`` per axis, starting at the identity. -> world_from_cam [N x 4 x 4] float64"""
+    steps = make_transform(
+        random_rotation((num_views - 1,), step_deg, generator),
+        torch.randn(num_views - 1, 3, generator=generator, dtype=torch.float64) * step_m,
+    )
+    poses = [torch.eye(4, dtype=torch.float64)]
+    for k in range(num_views - 1):
+        poses.append(poses[-1] @ steps[k])
+    return torch.stack(poses)
+
+
 def rotation_error_deg(rot_a: torch.Tensor, rot_b: torch.Tensor) -> torch.Tensor:
     """Geodesic angle between rotations, in degrees.
 

@@ -2,20 +2,16 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 import stat
 import zipfile
 from pathlib import Path, PurePosixPath
 
+from stages.common import InputError
 
-class ArchiveError(Exception):
+
+class ArchiveError(InputError):
     """An archive that is incomplete, corrupt or unsafe to extract; the message names the file."""
-
-    def __init__(self, path: str | os.PathLike[str], problem: str) -> None:
-        self.path = Path(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
 
 
 def verify_zip(path: Path) -> int:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from syncmatch.model import make_pairs
-from syncmatch.geometry import anchor_to_first, make_transform, random_rotation, relative_transforms
+from syncmatch.geometry import anchor_to_first, make_transform, random_rotation, random_walk_poses, relative_transforms
 
 
 def random_poses(num_views: int, generator: torch.Generator, spread: float = 1.0) -> torch.Tensor:
@@ -17,14 +17,7 @@ def random_poses(num_views: int, generator: torch.Generator, spread: float = 1.0
 
 def trajectory(num_views: int, generator: torch.Generator, step_deg: float = 3.0, step_m: float = 0.05) -> torch.Tensor:
     """A smooth-ish random walk of camera poses (a video). -> [N x 4 x 4]"""
-    steps = make_transform(
-        random_rotation((num_views - 1,), step_deg, generator),
-        torch.randn(num_views - 1, 3, generator=generator, dtype=torch.float64) * step_m,
-    )
-    poses = [torch.eye(4, dtype=torch.float64)]
-    for k in range(num_views - 1):
-        poses.append(poses[-1] @ steps[k])
-    return torch.stack(poses)
+    return random_walk_poses(num_views, generator, step_deg, step_m)
 
 
 def window_pairs(num_views: int, window: int) -> torch.Tensor:
