@@ -34,8 +34,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from manifests import atomic_write_json, atomic_write_text
+from stages.common import InputError
 
 from .archives import ArchiveError, safe_extract, verify_zip
+from .lists import read_associations
 
 if TYPE_CHECKING:
     from rich.progress import Progress
@@ -253,6 +255,21 @@ def looks_complete(folder: Path) -> bool:
     )
 
 
+def _check_extracted(staging: Path, name: str, archive: Path) -> None:
+    """Every image associated.txt lists must have come out of the archives; raises ArchiveError."""
+    if not (staging / "rgb.txt").is_file() and not (staging / "associated.txt").is_file():
+        raise ArchiveError(archive, f"archives hold no sequence (no rgb.txt/associated.txt under {name}/ or at the top)")
+    if not (staging / "associated.txt").is_file():
+        raise ArchiveError(archive, "archives hold no associated.txt (the RGB-D archive is incomplete)")
+    try:
+        entries = read_associations(staging / "associated.txt")
+    except InputError as exc:
+        raise ArchiveError(archive, f"associated.txt in the archive is unreadable: {exc.problem}") from exc
+    missing = [p for e in entries for p in (e.rgb_path, e.depth_path) if not (staging / p).is_file()]
+    if missing:
+        raise ArchiveError(archive, f"archives lack {len(missing)} of the images associated.txt lists (e.g. {missing[0]})")
+
+
 def _move_into_place(staging: Path, target: Path) -> None:
     """Move the extracted sequence (its marker already inside) from ``staging`` to ``target``.
 
@@ -295,13 +312,19 @@ def _download_sequence(
             if not dest.is_file():
                 download_file(url, dest, conf, progress, root, f"{position} {dest.name}".strip())
             archives.append((kind, url, dest))
+        for stale in root.glob(f".extract-{name}-*"):  # left by a run killed while extracting
+            shutil.rmtree(stale, ignore_errors=True)
         staging = Path(tempfile.mkdtemp(prefix=f".extract-{name}-", dir=root))
         os.chmod(staging, 0o755)  # mkdtemp makes it private; it becomes the sequence folder
         try:
-            for _, _, dest in archives:
-                safe_extract(dest, staging, strip_top=name)
-            if not (staging / "rgb.txt").is_file() and not (staging / "associated.txt").is_file():
-                raise ArchiveError(archives[0][2], f"archives hold no sequence (no rgb.txt/associated.txt under {name}/ or at the top)")
+            try:
+                for _, _, dest in archives:
+                    safe_extract(dest, staging, strip_top=name)
+                _check_extracted(staging, name, archives[-1][2])
+            except ArchiveError as exc:
+                for _, _, dest in archives:  # a bad archive must not be reused by the next run
+                    dest.unlink(missing_ok=True)
+                raise ArchiveError(exc.path, f"{exc.problem} (archives deleted: the next run downloads them again)") from exc
             atomic_write_json(
                 staging / MARKER_NAME,
                 {

@@ -264,3 +264,24 @@ def test_downloaded_folders_are_readable_by_others(tmp_path: Path, state: Server
     with serve(state) as url:
         download_eth3d(root, ["seq_a"], _conf(url))
     assert (root / "seq_a").stat().st_mode & 0o755 == 0o755
+
+
+def test_archives_without_the_listed_images_fail_and_are_fetched_again(tmp_path: Path) -> None:
+    from tests.ingest.local_server import MONO_PARTS, zip_sequence
+
+    source = write_eth3d_sequence(tmp_path / "src", "nodepth", num_frames=3)
+    state = ServerState()
+    state.files["/dataset_list_training.txt"] = b"nodepth\n"
+    state.files["/datasets/nodepth_mono.zip"] = zip_sequence(source, MONO_PARTS, "nodepth")
+    state.files["/datasets/nodepth_rgbd.zip"] = zip_sequence(source, ("depth.txt", "associated.txt"), "nodepth")
+    root = tmp_path / "data"
+    (root / ".extract-nodepth-stale1").mkdir(parents=True)  # left by a run killed while extracting
+    with serve(state) as url:
+        (result,) = download_eth3d(root, ["nodepth"], DownloadConfig(base_url=url, retry_wait_s=0.0, progress=False))
+        assert not result.ok and "lack 3 of the images associated.txt lists" in result.error
+        assert "archives deleted" in result.error
+        assert not (root / "nodepth" / ".download_complete.json").exists()
+        assert not list(root.glob(".extract-*")) and not list((root / ".downloads").glob("*.zip"))
+        publish_sequence(state, source, "nodepth")  # the mirror is fixed: the next run recovers
+        (result,) = download_eth3d(root, ["nodepth"], DownloadConfig(base_url=url, retry_wait_s=0.0, progress=False))
+    assert result.ok and (root / "nodepth" / "depth").is_dir()
