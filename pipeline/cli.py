@@ -25,7 +25,8 @@ from .layout import RunLayout, safe_name
 from .lock import RunDirBusy, RunDirLock
 from .logs import setup_logging
 from .output import print_result
-from .runner import StageReport, remove_stale_temporaries, run_stage
+from .runner import StageReport, remove_stale_temporaries, run_stage, unit_state
+from .state import StateStore
 from .status import status_table
 from .steps import EvaluateStep, ExportStep, IngestStep
 from .steps.sources import GT, pose_labels, resolve_source
@@ -139,6 +140,8 @@ def _existing_config(dataset: DatasetName | None, run_dir: Path | None, sequence
         config = RunConfig.load(run_dir)
     except (OSError, ValueError) as exc:
         raise _fail(str(exc)) from exc
+    if dataset is not None and dataset.value != config.dataset:
+        raise _fail(f"{run_dir} holds a {config.dataset!r} run, not {dataset.value!r}")
     config.sequences = _split(sequences)
     if config.sequences and config.layout.sequences.exists():
         try:
@@ -193,6 +196,22 @@ def _start(config: RunConfig, verbose: bool, command: str, dry_run: bool = False
     return RunContext(config)
 
 
+def _warn_if_ingest_is_out_of_date(ctx: RunContext) -> None:
+    """Export and evaluate read what ingest wrote: say so when the dataset changed since (they go on)."""
+    try:
+        units = IngestStep(ctx).plan()
+    except (InputError, ManifestError, OSError) as exc:
+        log.warning("cannot check whether the ingested data is up to date: %s", exc)
+        return
+    store = StateStore(ctx.layout)
+    stale = sorted(u.sequence for u in units if unit_state(store, u) == "stale")
+    gone = sorted(set(ctx.ingested_sequences()) - {u.sequence for u in units})
+    if stale:
+        log.warning("the data of %s changed since it was ingested; run `syncpose ingest` to refresh it", ", ".join(stale))
+    if gone:
+        log.warning("%s no longer in %s; run `syncpose ingest` to drop it", ", ".join(gone), ctx.config.root)
+
+
 def _finish(reports: list[StageReport]) -> None:
     _release_lock()
     failed = {unit: err for r in reports for unit, err in r.failed.items()}
@@ -228,7 +247,7 @@ def ingest(
 @app.command()
 def export(
     run_dir: RunDirOpt = None, format: FormatOpt = ExportFormat.TUM, source: SourceOpt = Source.poses,
-    poses: PosesOpt = None, out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: <run-dir>/exports/<source>/<format>).")] = None,
+    poses: PosesOpt = None, out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: <run-dir>/exports/<gt or poses label>/<format>).")] = None,
     dataset: DatasetOpt = None, sequences: SequencesOpt = None, force: ForceOpt = False, dry_run: DryRunOpt = False,
     verbose: VerboseOpt = False,
 ) -> None:
@@ -237,6 +256,7 @@ def export(
         raise _fail(f"{out}: --out is a file; pass a folder")
     config = _existing_config(dataset, run_dir, sequences)
     ctx = _start(config, verbose, "export", dry_run)
+    _warn_if_ingest_is_out_of_date(ctx)
     pose_source = _guard(resolve_source, ctx, source.value, poses)
     step = ExportStep(ctx, format, pose_source, out)
     report = _guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run)
@@ -250,16 +270,18 @@ def evaluate(
     run_dir: RunDirOpt = None,
     trajectory: Annotated[Optional[Path], typer.Option("--trajectory", "-t", help="A TUM trajectory file (any tool's), or a folder of <sequence>.txt files.")] = None,
     sequence: Annotated[Optional[str], typer.Option("--sequence", help="Sequence a single --trajectory file belongs to (default: its file name, or the run's only sequence).")] = None,
-    label: Annotated[Optional[str], typer.Option("--label", help="Name for this estimate in reports (default: the poses label, or the trajectory's name).")] = None,
+    label: Annotated[Optional[str], typer.Option("--label", help="Name for this estimate in reports (default: the poses label, or file-<trajectory file or folder name>).")] = None,
     source: SourceOpt = Source.poses, poses: PosesOpt = None, dataset: DatasetOpt = None, sequences: SequencesOpt = None,
     force: ForceOpt = False, dry_run: DryRunOpt = False, verbose: VerboseOpt = False,
 ) -> None:
     """Score estimates by ETH3D's rules (ATE RMSE after SE(3)/Sim(3) alignment, RPE, success, AUC)."""
     config = _existing_config(dataset, run_dir, sequences)
     ctx = _start(config, verbose, "evaluate", dry_run)
+    _warn_if_ingest_is_out_of_date(ctx)
     if trajectory is not None:
         files = _guard(_trajectory_files, ctx, trajectory, sequence)
-        step = EvaluateStep(ctx, trajectories=files, label=label or f"file-{trajectory.stem}")
+        step = EvaluateStep(ctx, trajectories=files, label=label or f"file-{trajectory.stem}",
+                            whole_dataset=trajectory.is_dir())
     else:
         step = EvaluateStep(ctx, source=_guard(resolve_source, ctx, source.value, poses), label=label)
     _finish([_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run)])
@@ -270,7 +292,11 @@ def _trajectory_files(ctx: RunContext, trajectory: Path, sequence: str | None) -
         raise InputError(trajectory, "no such trajectory file or folder")
     names = ctx.ingested_sequences()
     if trajectory.is_dir():
-        files: dict[str, Path | None] = {p.stem: p for p in sorted(trajectory.glob("*.txt")) if p.stem in names}
+        candidates = sorted(p for p in trajectory.glob("*.txt") if not p.stem.endswith("_runtime"))
+        unmatched = [p.name for p in candidates if p.stem not in names]
+        if unmatched:
+            log.warning("%s: %s match no ingested sequence; ignored", trajectory, ", ".join(unmatched))
+        files: dict[str, Path | None] = {p.stem: p for p in candidates if p.stem in names}
         if not files:
             raise InputError(trajectory, f"no <sequence>.txt file for any ingested sequence ({', '.join(names)})")
         missing = [n for n in names if n not in files]
@@ -373,6 +399,8 @@ def synth(
         except ValueError as exc:
             raise _fail(f"--prefix: {exc}; it names sequence folders inside --out") from exc
     setup_logging(verbose, out / ".logs")
+    if suite and (family != "easy" or prefix is not None):
+        raise _fail("--family and --prefix make a non-suite set; --suite writes every family with its own name")
     if not suite and family not in FAMILIES:
         raise _fail(f"--family {family!r}: unknown; choose from {', '.join(FAMILIES)}")
     try:

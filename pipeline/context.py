@@ -42,6 +42,15 @@ class RunContext:
         return [n for n in names if self.layout.frames(n).exists()]
 
 
+    def failed_sequences(self) -> dict[str, str]:
+        """Selected sequences whose ingest failed -> the recorded error."""
+        path = self.layout.sequences
+        if not path.exists():
+            return {}
+        rows = read_manifest(path, "sequences").to_pylist()
+        return {r["name"]: r["error"] or "ingest failed" for r in rows if r["status"] != "ok" and self.selected(r["name"])}
+
+
 def manifest_fingerprint(path: Path) -> str:
     """The fingerprint a stage stored in a manifest's metadata (raises ManifestError if it has none)."""
     meta = read_metadata(path)

@@ -28,7 +28,8 @@ def _step_for(ctx: RunContext, record: UnitRecord) -> Stage:
     if record.stage == "evaluate":
         if params.get("source"):
             return EvaluateStep(ctx, source=PoseSource(params["source"]), label=params["label"])
-        return EvaluateStep(ctx, trajectories={k: Path(v) if v else None for k, v in params["trajectories"].items()}, label=params["label"])
+        return EvaluateStep(ctx, trajectories={k: Path(v) if v else None for k, v in params["trajectories"].items()},
+                            label=params["label"], whole_dataset=params.get("whole_dataset"))
     return IngestStep(ctx)
 
 
@@ -79,8 +80,11 @@ def unit_states(ctx: RunContext) -> dict[str, dict[str, tuple[str, str | None]]]
 def status_table(ctx: RunContext) -> Table:
     """The rich table printed by ``syncpose status``."""
     states = unit_states(ctx)
-    if ctx.layout.sequences.exists():  # the dataset as last ingested; older sequences' records are history
+    if ctx.layout.sequences.exists():
+        # The dataset as last ingested plus what ingest would pick up now (new sequences show as pending);
+        # records of sequences that are gone are history.
         sequences = set(read_manifest(ctx.layout.sequences, "sequences")["name"].to_pylist())
+        sequences |= set(states.get("ingest", {}))
     else:
         sequences = {seq for col in states.values() for seq in col}
     columns = sorted(states, key=lambda c: (["ingest", "export", "evaluate"].index(c.split()[0]) if c.split()[0] in ("ingest", "export", "evaluate") else 9, c))

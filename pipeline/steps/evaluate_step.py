@@ -36,6 +36,7 @@ class EvaluateStep(Stage):
         source: PoseSource | None = None,
         trajectories: dict[str, Path | None] | None = None,
         label: str | None = None,
+        whole_dataset: bool | None = None,
     ) -> None:
         if (source is None) == (trajectories is None):
             raise ValueError("evaluate needs exactly one of a pose source or trajectory files")
@@ -45,6 +46,10 @@ class EvaluateStep(Stage):
         self.label = label or (source.label if source else "external")
         self.params = {"label": self.label, "source": source.label if source else None,
                        "trajectories": {k: None if v is None else str(v) for k, v in sorted(self.trajectories.items())}}
+        # Scoring the whole dataset (a pose source, or a folder of trajectories) also counts the
+        # sequences whose ingest failed, as failures; a single trajectory file scores one sequence.
+        self.whole_dataset = source is not None if whole_dataset is None else whole_dataset
+        self.params["whole_dataset"] = self.whole_dataset
         self.summary = None
         self.planned_names: set[str] = set()
 
@@ -64,6 +69,9 @@ class EvaluateStep(Stage):
                 units.append(self._unit(sequence))
             except (ManifestError, InputError, OSError) as exc:
                 units.append(unplannable_unit(self.name, sequence, exc, self.label, self.params))
+        if self.whole_dataset:
+            for sequence, error in sorted(self.ctx.failed_sequences().items()):
+                units.append(self._failed_ingest_unit(sequence, error))
         if self.source is None:
             for name in sorted(set(self.trajectories) - set(names)):
                 log.warning("%s: trajectory %s names no ingested sequence of this run; not evaluated",
@@ -102,6 +110,20 @@ class EvaluateStep(Stage):
             verdict = "success" if row["success"] else "fail"
             text = f"ATE {ate:.2f} cm, {verdict}" if ate is not None else f"not evaluated: {row.get('error')}"
             return UnitResult([out], text)
+
+        return Unit(self.name, sequence, fp, work, qualifier=self.label, params=self.params)
+
+    def _failed_ingest_unit(self, sequence: str, error: str) -> Unit:
+        """A sequence that could not be ingested is scored as a failure (ETH3D counts it as one)."""
+        fp = fingerprint(self.name, {"params": self.params, "ingest_error": error}, {})
+        out = self.ctx.layout.evaluation(self.label, sequence)
+
+        def work() -> UnitResult:
+            method, pass_ = self._method()
+            row = {"sequence": sequence, "method": method, "pass": pass_, "trajectory": None, "num_frames": 0,
+                   "num_estimated": 0, "success": False, "error": f"ingest failed: {error}"}
+            write_manifest("evaluations", [row], out, {"fingerprint": fp})
+            return UnitResult([out], "not evaluated: its ingest failed")
 
         return Unit(self.name, sequence, fp, work, qualifier=self.label, params=self.params)
 

@@ -77,6 +77,7 @@ def resolve_source(ctx: RunContext, source: str, label: str | None) -> PoseSourc
     if not labels:
         raise FileNotFoundError(
             f"{ctx.layout.manifests / 'poses'}: no estimated poses in this run directory "
-            "(no pose estimator is installed yet); use --source gt to export the ground truth"
+            "(no pose estimator is installed yet); use --source gt for the ground truth, or "
+            "`syncpose evaluate --trajectory FILE` to score another tool's trajectory"
         )
     return PoseSource(labels[-1])

@@ -197,7 +197,7 @@ def write_sequence(out_dir: Path, config: SynthConfig, seed: int, *, overwrite: 
             return out_dir
         if not overwrite:
             why = "a sequence rendered with a different config/seed/version" if same is False else "something that is not a finished synthetic sequence"
-            raise SynthOutputError(f"{out_dir}: already holds {why}; pass overwrite=True (--force) to replace it")
+            raise SynthOutputError(f"{out_dir}: already holds {why}; re-render it with `syncpose synth --force` (overwrite=True)")
     root.mkdir(parents=True, exist_ok=True)
     partial = root / f".{name}.partial"
     if partial.exists():

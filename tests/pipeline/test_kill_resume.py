@@ -72,4 +72,6 @@ def test_kill_during_export_and_evaluate_then_rerun(reference: tuple[Path, dict]
     for name in clean:
         if name.startswith(("reports/", "manifests/evaluations")):
             assert killed[name].drop_columns(["trajectory"]).equals(clean[name].drop_columns(["trajectory"])), name
-    assert killed["reports/gt.parquet"].num_rows == 2
+    report = {r["sequence"]: r for r in killed["reports/gt.parquet"].to_pylist()}
+    assert sorted(report) == ["seq_a", "seq_b", "seq_c"]  # seq_b failed ingest: scored as a failure
+    assert report["seq_b"]["error"].startswith("ingest failed:") and not report["seq_b"]["success"]

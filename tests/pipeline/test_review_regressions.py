@@ -120,6 +120,8 @@ def test_typos_and_wrong_paths_are_usage_errors(ingested: tuple[Path, Path], tmp
         (("evaluate", "--run-dir", run, "--trajectory", run / "exports/gt/tum/seq_a.txt", "--sequence", "seq_A"), "not an ingested sequence"),
         (("synth", "--out", a_file), "--out is a file"),
         (("synth", "--out", tmp_path / "s", "--prefix", "../escape"), "--prefix"),
+        (("synth", "--out", tmp_path / "s", "--suite", "--family", "low_texture"), "--suite writes every family"),
+        (("export", "--run-dir", run, "--dataset", "tum", "--source", "gt"), "holds a 'folder' run"),
         (("ingest", "--dataset", "folder", "--root", tmp_path, "--run-dir", run), "was made from"),
     ]
     for args, message in cases:
@@ -163,3 +165,25 @@ def test_export_cleans_leftovers_of_a_killed_export_in_its_out_folder(ingested: 
     code, log = cli("export", "--run-dir", run, "--format", "scannet", "--source", "gt", "--out", out)
     assert code == 0, log
     assert not leftover.exists() and (out / "seq_a" / "pose" / "0.txt").exists()
+
+
+def test_status_lists_a_new_sequence_as_pending(ingested: tuple[Path, Path]) -> None:
+    from tests.ingest.fake_eth3d import write_eth3d_sequence
+
+    data, run = ingested
+    write_eth3d_sequence(data, "seq_d", num_frames=3)
+    out = cli("status", "--run-dir", run)[1]
+    row = next(line for line in out.splitlines() if "seq_d" in line)
+    assert [c.strip() for c in row.split("│")[2:-1]][0] == "pending"
+
+
+def test_export_warns_when_the_dataset_changed_since_ingest(ingested: tuple[Path, Path]) -> None:
+    import shutil
+
+    data, run = ingested
+    gt = data / "seq_a" / "groundtruth.txt"
+    gt.write_text(gt.read_text() + "\n")
+    shutil.rmtree(data / "seq_c")
+    code, out = cli("export", "--run-dir", run, "--format", "tum", "--source", "gt")
+    assert code == 0
+    assert "the data of seq_a changed since it was ingested" in out and "seq_c no longer in" in out
