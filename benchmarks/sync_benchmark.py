@@ -96,6 +96,14 @@ def _timed(fn, device: torch.device, repeats: int) -> float:
     return min(times)
 
 
+def _problem(poses: torch.Tensor, pairs: torch.Tensor, rot_deg: float, trans_m: float, g: torch.Generator,
+             device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Noisy measurements of ``pairs`` with unit confidences, on ``device``. -> (pairs, rel, conf)"""
+    rel = noisy_pairwise(poses, pairs, rot_deg, trans_m, g).to(device)
+    conf = torch.ones(len(pairs), dtype=torch.float64, device=device)
+    return pairs.to(device), rel, conf
+
+
 def accuracy_sweeps(sizes: Sizes, device: torch.device, seed: int) -> list[dict]:
     rows = []
     sweeps = [("rotation", r, 0.0) for r in sizes.rot_noise_deg] + [("translation", 0.0, t) for t in sizes.trans_noise_m]
@@ -105,10 +113,7 @@ def accuracy_sweeps(sizes: Sizes, device: torch.device, seed: int) -> list[dict]
             errors = {m: ([], []) for m in METHODS}
             for _ in range(sizes.trials):
                 poses = scene_poses(n, g)
-                pairs = make_pairs(n, "all")
-                rel = noisy_pairwise(poses, pairs, rot_deg, trans_m, g).to(device)
-                conf = torch.ones(len(pairs), dtype=torch.float64, device=device)
-                pairs = pairs.to(device)
+                pairs, rel, conf = _problem(poses, make_pairs(n, "all"), rot_deg, trans_m, g, device)
                 for method in METHODS:
                     rot, trans = pose_errors(_run(method, n, pairs, rel, conf).cpu(), poses)
                     errors[method][0].append(float(rot.mean()))
@@ -127,10 +132,7 @@ def runtime_sweep(sizes: Sizes, device: torch.device, seed: int) -> list[dict]:
     for n in sizes.views:
         g = torch.Generator().manual_seed(seed + n)
         poses = scene_poses(n, g)
-        pairs = make_pairs(n, "all")
-        rel = noisy_pairwise(poses, pairs, 5.0, 0.05, g).to(device)
-        conf = torch.ones(len(pairs), dtype=torch.float64, device=device)
-        pairs = pairs.to(device)
+        pairs, rel, conf = _problem(poses, make_pairs(n, "all"), 5.0, 0.05, g, device)
         for method in METHODS:
             ms = _timed(lambda: _run(method, n, pairs, rel, conf), device, sizes.timing_repeats)
             rows.append({"views": n, "method": method, "ms": ms})
@@ -142,10 +144,7 @@ def sparse_sweep(sizes: Sizes, device: torch.device, seed: int) -> list[dict]:
     for n in sizes.sparse_views:
         g = torch.Generator().manual_seed(seed + n)
         poses = video_poses(n, g)
-        pairs = make_pairs(n, "window", sizes.sparse_window)
-        rel = noisy_pairwise(poses, pairs, 0.5, 0.005, g).to(device)
-        conf = torch.ones(len(pairs), dtype=torch.float64, device=device)
-        pairs = pairs.to(device)
+        pairs, rel, conf = _problem(poses, make_pairs(n, "window", sizes.sparse_window), 0.5, 0.005, g, device)
         repeats = max(2, sizes.timing_repeats - 2)
         row = {"views": n, "window": sizes.sparse_window, "edges": len(pairs)}
         row["ls_ms"] = _timed(lambda: synchronize_sparse(n, pairs, rel, conf), device, repeats)
