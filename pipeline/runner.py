@@ -88,7 +88,6 @@ class StageReport:
     written: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)  # unit id -> error
-    planned: list[str] = field(default_factory=list)
 
     def line(self) -> str:
         return f"{self.stage}: {len(self.written)} written, {len(self.skipped)} skipped, {len(self.failed)} failed"
@@ -138,7 +137,7 @@ def run_stage(
     units = stage.plan()
     if on_planned is not None and not dry_run:
         on_planned()
-    report = StageReport(stage.name, planned=[u.id for u in units])
+    report = StageReport(stage.name)
     todo: list[Unit] = []
     for unit in units:
         state = unit_state(store, unit)

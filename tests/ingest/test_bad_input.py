@@ -40,6 +40,13 @@ def seq(tmp_path: Path) -> Path:
     return write_eth3d_sequence(tmp_path, "seq_a", num_frames=4)
 
 
+
+def _swap_lines(path: Path, first: int, second: int) -> None:
+    """Swap two lines (0-based) of a text file."""
+    lines = path.read_text().splitlines()
+    lines[first], lines[second] = lines[second], lines[first]
+    path.write_text("\n".join(lines) + "\n")
+
 def test_missing_image(seq: Path) -> None:
     _rgb(seq, 2).unlink()
     err = _expect(seq, _rgb(seq, 2), "image file does not exist")
@@ -132,16 +139,12 @@ def test_empty_rgb_list(seq: Path) -> None:
 
 
 def test_unsorted_associated_list(seq: Path) -> None:
-    lines = (seq / "associated.txt").read_text().splitlines()
-    lines[1], lines[2] = lines[2], lines[1]
-    (seq / "associated.txt").write_text("\n".join(lines) + "\n")
+    _swap_lines(seq / "associated.txt", 1, 2)
     _expect(seq, seq / "associated.txt", "line 3: timestamps not sorted")
 
 
 def test_unsorted_depth_list(seq: Path) -> None:
-    lines = (seq / "depth.txt").read_text().splitlines()
-    lines[3], lines[4] = lines[4], lines[3]  # two header lines first
-    (seq / "depth.txt").write_text("\n".join(lines) + "\n")
+    _swap_lines(seq / "depth.txt", 3, 4)  # two header lines first
     _expect(seq, seq / "depth.txt", "line 5: timestamps not sorted")
 
 
@@ -235,7 +238,5 @@ def test_bad_sequence_beside_good_ones(tmp_path: Path) -> None:
 
 
 def test_unsorted_ground_truth(seq: Path) -> None:
-    lines = (seq / "groundtruth.txt").read_text().splitlines()
-    lines[3], lines[4] = lines[4], lines[3]  # two header lines first
-    (seq / "groundtruth.txt").write_text("\n".join(lines) + "\n")
+    _swap_lines(seq / "groundtruth.txt", 3, 4)  # two header lines first
     _expect(seq, seq / "groundtruth.txt", "line 5: timestamps not strictly increasing")
