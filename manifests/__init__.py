@@ -15,9 +15,11 @@ from .io import (
     write_manifest,
 )
 from .matrices import column_to_matrices, matrices_to_column
-from .schemas import SCHEMA_VERSION, SCHEMAS, register_schema, schema_for
+from .schemas import DISTORTION_FIELDS, POSE_KINDS, SCHEMA_VERSION, SCHEMAS, register_schema, schema_for
 
 __all__ = [
+    "DISTORTION_FIELDS",
+    "POSE_KINDS",
     "SCHEMA_VERSION",
     "SCHEMAS",
     "ManifestError",

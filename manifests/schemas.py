@@ -14,7 +14,7 @@ from __future__ import annotations
 import pyarrow as pa
 
 #: Bumped whenever any schema below changes incompatibly; files with a newer version are refused.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: lens distortion in frames; pose kinds; rotation and trivial-reference evaluation; features, pairs, quality
 
 MATRIX4 = pa.list_(pa.float64(), 16)
 
@@ -54,8 +54,17 @@ FRAMES = pa.schema(
         pa.field("cy", pa.float64(), nullable=False),
         pa.field("depth_scale", pa.float64(), nullable=False),
         pa.field("gt_world_from_cam", MATRIX4),  # null where no ground truth covers the frame
+    # OpenCV plumb-bob lens distortion of the colour image (k1 k2 p1 p2 k3); null when the images are
+    # undistorted or the dataset does not say.
+    pa.field("k1", pa.float64()),
+    pa.field("k2", pa.float64()),
+    pa.field("p1", pa.float64()),
+    pa.field("p2", pa.float64()),
+    pa.field("k3", pa.float64()),
     ]
 )
+
+DISTORTION_FIELDS = ("k1", "k2", "p1", "p2", "k3")
 
 POSES = pa.schema(
     [
@@ -66,8 +75,14 @@ POSES = pa.schema(
         pa.field("method", pa.string(), nullable=False),  # e.g. "syncmatch", "gt", "colmap"
         pa.field("pass", pa.int16(), nullable=False),  # estimator pass (0 before fine-tuning)
         pa.field("confidence", pa.float32()),  # per-frame confidence in [0, 1], null if unknown
+    # How the pose was obtained: "registered" (synchronized from accepted pairs), "interpolated" (a frame
+    # no pair registered, posed between its neighbours), "bridged" (a component joined by a weak edge);
+    # null when the method does not say (ground truth, other tools).
+    pa.field("pose_kind", pa.string()),
     ]
 )
+
+POSE_KINDS = ("registered", "interpolated", "bridged")
 
 EVALUATIONS = pa.schema(
     [
@@ -82,8 +97,71 @@ EVALUATIONS = pa.schema(
         pa.field("sim3_scale", pa.float64()),
         pa.field("rpe_trans_cm", pa.float64()),  # per-frame relative translation error, RMSE
         pa.field("rpe_rot_deg", pa.float64()),  # per-frame relative rotation error, RMSE
+    pa.field("rot_err_mean_deg", pa.float64()),  # absolute rotation error after one rotation alignment
+    pa.field("rot_err_median_deg", pa.float64()),
+    pa.field("trivial_ate_cm", pa.float64()),  # SE(3) ATE of a camera that never moves (RMS spread of gt)
+    pa.field("trivial", pa.bool_()),  # the ATE is not clearly below the trivial reference
         pa.field("success", pa.bool_(), nullable=False),
         pa.field("error", pa.string()),  # why it could not be evaluated, null when it was
+    ]
+)
+
+FEATURES = pa.schema(
+    [
+        pa.field("sequence", pa.string(), nullable=False),
+        pa.field("frame_index", pa.int32(), nullable=False),
+        pa.field("backend", pa.string(), nullable=False),  # "rootsift" or "syncmatch"
+        pa.field("store", pa.string(), nullable=False),  # folder of the sequence's feature arrays
+        pa.field("offset", pa.int64(), nullable=False),  # first row of this frame in the store's arrays
+        pa.field("num_keypoints", pa.int32(), nullable=False),  # keypoints lifted to 3D (rows in the store)
+        pa.field("num_detected", pa.int32(), nullable=False),  # keypoints found before depth lifting
+        pa.field("detect_threshold", pa.float32()),  # detector threshold the frame ended with (rootsift)
+    ]
+)
+
+PAIRS = pa.schema(
+    [
+        pa.field("sequence", pa.string(), nullable=False),
+        pa.field("i", pa.int32(), nullable=False),
+        pa.field("j", pa.int32(), nullable=False),  # i < j
+        pa.field("cam_i_from_cam_j", MATRIX4, nullable=False),
+        pa.field("kind", pa.string(), nullable=False),  # "window", "all", "retrieval", "loop"
+        pa.field("method", pa.string(), nullable=False),  # "features" or "geometric"
+        pa.field("step", pa.string(), nullable=False),  # "match" (first registration) or "gart" (re-matched)
+        pa.field("pass", pa.int16(), nullable=False),
+        pa.field("num_matches", pa.int32(), nullable=False),
+        pa.field("num_inliers", pa.int32(), nullable=False),
+        pa.field("inlier_ratio", pa.float32(), nullable=False),
+        pa.field("residual_m", pa.float32()),  # median 3D residual of the inliers, metres
+        pa.field("confidence", pa.float32(), nullable=False),  # synchronization weight (0 = not an edge)
+        pa.field("accepted", pa.bool_(), nullable=False),
+        pa.field("reason", pa.string()),  # why a pair was rejected; null when accepted
+        pa.field("match_offset", pa.int64()),  # first inlier match of the pair in the matches store
+        pa.field("match_count", pa.int32()),  # inlier matches stored (keypoint index pairs)
+    ]
+)
+
+QUALITY = pa.schema(
+    [
+        pa.field("sequence", pa.string(), nullable=False),
+        pa.field("method", pa.string(), nullable=False),
+        pa.field("pass", pa.int16(), nullable=False),
+        pa.field("num_frames", pa.int32(), nullable=False),
+        pa.field("min_pairs", pa.int32(), nullable=False),  # the k of share_with_min_pairs
+        pa.field("share_with_min_pairs", pa.float64(), nullable=False),  # frames with >= k accepted pairs
+        pa.field("median_residual_m", pa.float64()),  # median pair translation residual after sync
+        pa.field("median_residual_deg", pa.float64()),  # median pair rotation residual after sync
+        pa.field("loops_proposed", pa.int32(), nullable=False),
+        pa.field("loops_accepted", pa.int32(), nullable=False),
+        pa.field("loops_rejected", pa.int32(), nullable=False),
+        pa.field("pairs_dropped_by_sync", pa.int32(), nullable=False),  # inconsistent with the solution
+        pa.field("components", pa.int32(), nullable=False),  # before bridging
+        pa.field("frames_interpolated", pa.int32(), nullable=False),
+        pa.field("refinement", pa.string()),  # what refinement was kept, e.g. "bundle" or "none"
+        pa.field("refinement_gain", pa.float64()),  # held-out residual before / after (> 1 = helped)
+        pa.field("runtime_s", pa.float64()),
+        pa.field("likely_failed", pa.bool_(), nullable=False),
+        pa.field("reason", pa.string()),  # why it is likely failed; null otherwise
     ]
 )
 
@@ -93,6 +171,9 @@ SCHEMAS: dict[str, pa.Schema] = {
     "frames": FRAMES,
     "poses": POSES,
     "evaluations": EVALUATIONS,
+    "features": FEATURES,
+    "pairs": PAIRS,
+    "quality": QUALITY,
 }
 
 

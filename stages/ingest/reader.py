@@ -10,13 +10,13 @@ from typing import Any
 
 import numpy as np
 
-from manifests import matrices_to_column, to_table
+from manifests import DISTORTION_FIELDS, matrices_to_column, to_table
 from stages.common import InputError, interpolate_trajectory, read_tum_trajectory
 from stages.common.progress import track
 
 from .association import associate_timestamps
 from .images import ImageInfo, check_colour, check_depth, image_info
-from .intrinsics import TUM_DISTORTED_CAMERAS, TUM_INTRINSICS, tum_camera_from_name
+from .intrinsics import TUM_DISTORTION, TUM_INTRINSICS, tum_camera_from_name
 from .lists import read_associations, read_calibration, read_image_list
 from .types import DATASET_KINDS, ETH3D_LAYOUT_KINDS, IngestConfig, IngestedSequence, SequenceRef
 
@@ -101,15 +101,21 @@ def _pairs_by_timestamp(folder: Path, max_dt: float) -> list[_FramePair]:
     ]
 
 
-def _intrinsics(folder: Path, dataset: str, conf: IngestConfig, warnings: list[str]) -> tuple[float, float, float, float]:
-    """Explicit config > calibration.txt > (TUM only) the Freiburg camera named by the folder."""
+Distortion = tuple[float, float, float, float, float] | None
+
+
+def _intrinsics(folder: Path, dataset: str, conf: IngestConfig) -> tuple[tuple[float, float, float, float], Distortion]:
+    """Explicit config > calibration.txt > (TUM only) the Freiburg camera named by the folder.
+
+    Returns the pinhole intrinsics and the plumb-bob distortion where the source gives one (TUM fr1/fr2).
+    """
     calibration = folder / "calibration.txt"
     if conf.intrinsics is not None:
         if calibration.is_file():
             logger.info("%s: explicit intrinsics %s override %s", folder.name, conf.intrinsics, calibration)
-        return conf.intrinsics
+        return conf.intrinsics, None
     if calibration.is_file():
-        return read_calibration(calibration)
+        return read_calibration(calibration), None
     if dataset != "tum":
         raise InputError(calibration, "file does not exist: calibration 'fx fy cx cy' is needed (or pass explicit intrinsics)")
     camera = tum_camera_from_name(folder.name)
@@ -119,14 +125,7 @@ def _intrinsics(folder: Path, dataset: str, conf: IngestConfig, warnings: list[s
             f"cannot tell the TUM camera from the folder name {folder.name!r} (expected freiburg1/2/3 or fr1/2/3); "
             "add calibration.txt or pass explicit intrinsics",
         )
-    if camera in TUM_DISTORTED_CAMERAS:
-        message = (
-            f"{folder.name}: TUM freiburg{camera} images are distorted; only pinhole intrinsics are recorded "
-            "(distortion ignored)"
-        )
-        logger.warning(message)
-        warnings.append(message)
-    return TUM_INTRINSICS[camera]
+    return TUM_INTRINSICS[camera], TUM_DISTORTION.get(camera)
 
 
 def _checked(path: Path, source: str, mode: str, check: Any) -> ImageInfo | None:
@@ -208,7 +207,7 @@ def ingest_sequence(ref: SequenceRef, dataset: str, conf: IngestConfig | None = 
         pairs = _pairs_from_associations(folder)
     else:
         pairs = _pairs_by_timestamp(folder, conf.max_association_dt)
-    fx, fy, cx, cy = _intrinsics(folder, dataset, conf, warnings)
+    (fx, fy, cx, cy), distortion = _intrinsics(folder, dataset, conf)
     width, height = _image_size(pairs, conf.verify_images)
     timestamps = np.array([p.rgb_timestamp for p in pairs])
     gt = _ground_truth(folder, timestamps, conf)
@@ -230,6 +229,7 @@ def ingest_sequence(ref: SequenceRef, dataset: str, conf: IngestConfig | None = 
             "cy": [cy] * n,
             "depth_scale": [conf.depth_scale] * n,
             "gt_world_from_cam": gt,
+            **{name: [None if distortion is None else distortion[k]] * n for k, name in enumerate(DISTORTION_FIELDS)},
         },
     )
     has_gt = (folder / "groundtruth.txt").is_file()

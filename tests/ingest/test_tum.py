@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from manifests import column_to_matrices
+from manifests import DISTORTION_FIELDS, column_to_matrices
 from stages.common import InputError, interpolate_trajectory, read_tum_trajectory
 from stages.ingest import IngestConfig, SequenceRef, discover_sequences, ingest_sequence
 from stages.ingest.association import associate_timestamps
-from stages.ingest.intrinsics import TUM_INTRINSICS, tum_camera_from_name
+from stages.ingest.intrinsics import TUM_DISTORTION, TUM_INTRINSICS, tum_camera_from_name
 from tests.ingest.fake_eth3d import known_pose, write_tum_sequence
 
 
@@ -76,13 +76,16 @@ def test_synthetic_tum_sequence(tmp_path: Path, caplog: pytest.LogCaptureFixture
         np.testing.assert_allclose(pose, known_pose(t), atol=1e-6)
 
 
-def test_distorted_camera_warns_once(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_distorted_camera_records_its_distortion(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     folder = write_tum_sequence(tmp_path, "rgbd_dataset_freiburg2_fake")
     with caplog.at_level(logging.WARNING, logger="syncpose.ingest"):
         out = _ingest(folder)
-    warnings = [r for r in caplog.records if "distorted" in r.getMessage()]
-    assert len(warnings) == 1 and out.warnings and "freiburg2" in out.warnings[0]
+    assert not [r for r in caplog.records if "distort" in r.getMessage()]  # recorded, not ignored
     assert out.sequence["fx"] == TUM_INTRINSICS[2][0]
+    row = out.frames.slice(0, 1).to_pylist()[0]
+    assert tuple(row[name] for name in DISTORTION_FIELDS) == TUM_DISTORTION[2]
+    undistorted = _ingest(write_tum_sequence(tmp_path / "fr3", "rgbd_dataset_freiburg3_fake"))
+    assert undistorted.frames.column("k1").null_count == undistorted.frames.num_rows
 
 
 def test_unknown_camera_without_calibration_is_an_error(tmp_path: Path) -> None:
