@@ -21,11 +21,29 @@ from .geometry import (
     rotation_error_deg,
     transform_points,
 )
+from .graph_sync import (
+    RobustSyncConfig,
+    RobustSyncResult,
+    bridge_components,
+    connected_components,
+    pair_residuals,
+    robust_synchronize,
+    synchronize_graph,
+)
 from .losses import pairwise_loss, registration_loss, synchronized_loss
 from .model import MultiviewConfig, MultiviewModel, MultiviewOutput, PairMode, StepOutput, SyncMethod, make_pairs
 from .pointcloud import PointCloudConfig, feature_pointcloud
 from .procrustes import weighted_procrustes
-from .ransac import TRAIN_RANSAC, RansacConfig, soft_inlier_scores, wp_ransac
+from .ragged import RaggedMatchConfig, RaggedMatches, match_ragged
+from .ransac import (
+    TRAIN_RANSAC,
+    InlierConfig,
+    RansacConfig,
+    RansacResult,
+    soft_inlier_scores,
+    wp_ransac,
+    wp_ransac_inliers,
+)
 from .refinement import gart_correspondences
 from .sparse_sync import block_banded_cholesky, block_banded_solve, synchronize_sparse
 from .synchronization import (

@@ -140,3 +140,87 @@ def wp_ransac(
     refined = weights * best_scores.to(weights.dtype)
     transform = weighted_procrustes(source, target, refined)
     return transform, refined
+
+
+@dataclass(frozen=True)
+class InlierConfig:
+    """Hard inliers for the refits: residual < base_m + depth_slope * z^2 (depth noise grows ~z^2)."""
+
+    base_m: float = 0.02  # inlier threshold at zero depth
+    depth_slope: float = 0.01  # + slope * z^2 (z = larger depth of the two points), metres
+    refits: int = 2  # weighted-Procrustes refits on the hard inliers (0 = none)
+    min_inliers: int = 3  # a pair with fewer hard inliers keeps its previous transform
+    # Refit weights: input weight / threshold^2 (the threshold is the noise model, so this is
+    # inverse-variance weighting), or the input weights alone when False. With depth noise ~z^2
+    # the plain refit is less accurate than wp_ransac's soft weights; this one is more accurate
+    # than both (tests/syncmatch/test_ransac_inliers.py).
+    inverse_variance: bool = True
+
+    def __post_init__(self) -> None:
+        if self.base_m <= 0 or self.depth_slope < 0 or self.refits < 0 or self.min_inliers < 3:
+            raise ValueError(f"InlierConfig: need base_m > 0, depth_slope >= 0, refits >= 0 and "
+                             f"min_inliers >= 3, got {self}")
+
+
+@dataclass
+class RansacResult:
+    """WP-RANSAC followed by hard-inlier refits.
+
+    transform: [B x 4 x 4] float64 target_from_source; weights: [B x K] soft weights
+    w * exp(-residual / inlier_scale) against the final transform (as wp_ransac does against its
+    best hypothesis); inliers: [B x K] bool (weight > 0 and residual < threshold);
+    num_inliers: [B] long; residual: [B] float64 median residual of the inliers (metres, nan when none).
+    """
+
+    transform: torch.Tensor
+    weights: torch.Tensor
+    inliers: torch.Tensor
+    num_inliers: torch.Tensor
+    residual: torch.Tensor
+
+
+def _residuals(transform: torch.Tensor, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """transform: [B x 4 x 4], source/target: [B x K x 3] -> ||T s - t|| [B x K]"""
+    moved = source @ transform[:, :3, :3].transpose(-1, -2) + transform[:, None, :3, 3]
+    return (moved - target).norm(dim=-1)
+
+
+@torch.no_grad()
+def wp_ransac_inliers(
+    source: torch.Tensor,
+    target: torch.Tensor,
+    weights: torch.Tensor,
+    config: RansacConfig = RansacConfig(),
+    inliers: InlierConfig = InlierConfig(),
+    generator: torch.Generator | None = None,
+) -> RansacResult:
+    """`wp_ransac`, then `inliers.refits` rounds of: hard inliers under the depth-dependent
+    threshold -> weighted Procrustes on those inliers only (input weights, divided by the squared
+    threshold when `inliers.inverse_variance`). Not differentiable.
+
+    Points are in their own camera frames (z = depth). A pair with fewer than
+    `inliers.min_inliers` hard inliers keeps its previous transform.
+
+    source: [B x K x 3], target: [B x K x 3], weights: [B x K] (0 = padding / excluded)
+    -> RansacResult (transform [B x 4 x 4] float64, weights/inliers [B x K], num_inliers/residual [B])
+    """
+    transform, _ = wp_ransac(source, target, weights, config, generator)
+    src, tgt = source.double(), target.double()
+    w = weights.double().clamp_min(0.0)
+    depth = torch.maximum(src[..., 2], tgt[..., 2]).clamp_min(0.0)
+    threshold = inliers.base_m + inliers.depth_slope * depth**2  # [B x K]
+
+    def hard(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        residual = _residuals(t, src, tgt)
+        return (w > 0) & (residual < threshold), residual
+
+    fit_weights = w / threshold**2 if inliers.inverse_variance else w
+    mask, residual = hard(transform)
+    for _ in range(inliers.refits):
+        refit = weighted_procrustes(src, tgt, fit_weights * mask.double())
+        enough = mask.sum(1) >= inliers.min_inliers
+        transform = torch.where(enough[:, None, None], refit, transform)
+        mask, residual = hard(transform)
+    median = torch.where(mask, residual, torch.full_like(residual, float("nan"))).nanmedian(dim=1).values
+    soft = (weights * torch.exp(-residual / config.inlier_scale).to(weights.dtype)).detach()
+    return RansacResult(transform, soft, mask, mask.sum(1), median)
