@@ -8,7 +8,13 @@ from pathlib import Path
 
 from manifests import ManifestError, atomic_write_text, read_manifest, to_table, write_manifest
 from stages.common import InputError, read_tum_trajectory
-from stages.evaluate import evaluate_trajectory, summarize_evaluations, trajectory_from_poses
+from stages.evaluate import (
+    compare_with_ground_truth,
+    evaluate_trajectory,
+    plot_sequence,
+    summarize_evaluations,
+    trajectory_from_poses,
+)
 
 from ..context import RunContext, manifest_fingerprint
 from ..output import print_result
@@ -50,6 +56,7 @@ class EvaluateStep(Stage):
         # sequences whose ingest failed, as failures; a single trajectory file scores one sequence.
         self.whole_dataset = source is not None if whole_dataset is None else whole_dataset
         self.params["whole_dataset"] = self.whole_dataset
+        self.params["plots"] = True  # reports/<label>/<seq>.png beside the report
         self.summary = None
         self.planned_names: set[str] = set()
 
@@ -97,21 +104,54 @@ class EvaluateStep(Stage):
 
         def work() -> UnitResult:
             frames = read_manifest(layout.frames(sequence), "frames")
-            estimate = None
+            estimate, poses = None, None
             if estimate_path is not None and self.source is not None:
-                estimate = trajectory_from_poses(self.source.load(self.ctx, sequence, frames))
+                poses = self.source.load(self.ctx, sequence, frames)
+                estimate = trajectory_from_poses(poses)
             elif estimate_path is not None:
                 estimate = read_tum_trajectory(estimate_path)
             method, pass_ = self._method()
             row = evaluate_trajectory(sequence, frames, estimate, method=method, pass_=pass_,
                                       source=str(estimate_path) if estimate_path else "", conf=conf)
             write_manifest("evaluations", [row], out, {"fingerprint": fp})
+            outputs = [out]
+            plot = self._plot(sequence, frames, estimate, poses, row)
+            if plot is not None:
+                outputs.append(plot)
             ate = row.get("ate_se3_cm")
             verdict = "success" if row["success"] else "fail"
+            if row.get("trivial"):
+                verdict += f" (trivial: reference {row['trivial_ate_cm']:.2f} cm)"
             text = f"ATE {ate:.2f} cm, {verdict}" if ate is not None else f"not evaluated: {row.get('error')}"
-            return UnitResult([out], text)
+            return UnitResult(outputs, text)
 
         return Unit(self.name, sequence, fp, work, qualifier=self.label, params=self.params)
+
+    def _plot(self, sequence: str, frames, estimate, poses, row: dict) -> Path | None:
+        """Draw the sequence's picture; None (and no stale picture left) when it was not evaluated. A
+        picture that cannot be drawn is logged and skipped: the evaluation itself is already written."""
+        path = self.ctx.layout.plot(self.label, sequence)
+        path.unlink(missing_ok=True)
+        if row.get("ate_se3_cm") is None:
+            return None
+        try:
+            aligned = compare_with_ground_truth(frames, estimate, self.ctx.config.evaluate)
+            if aligned is None:
+                return None
+            kinds = None
+            if poses is not None and "pose_kind" in poses.column_names:
+                kinds = (poses.column("timestamp").to_pylist(), poses.column("pose_kind").to_pylist())
+            verdict = "success" if row["success"] else "fail"
+            title = (f"{sequence} -- {self.label}: ATE {row['ate_se3_cm']:.2f} cm (trivial reference "
+                     f"{row['trivial_ate_cm']:.2f} cm{', TRIVIAL' if row['trivial'] else ''}), "
+                     f"rotation {row['rot_err_mean_deg']:.2f} deg, {row['num_estimated']}/{row['num_frames']} "
+                     f"frames estimated, {verdict}")
+            return plot_sequence(path, aligned, title=title, pose_timestamps=kinds[0] if kinds else None,
+                                 pose_kinds=kinds[1] if kinds else None,
+                                 tolerance_s=self.ctx.config.evaluate.match_tolerance_s)
+        except Exception:  # the evaluation row is written; a picture must not turn it into a failure
+            log.exception("%s: could not draw %s", sequence, path)
+            return None
 
     def _failed_ingest_unit(self, sequence: str, error: str) -> Unit:
         """A sequence that could not be ingested is scored as a failure (ETH3D counts it as one)."""
@@ -123,6 +163,7 @@ class EvaluateStep(Stage):
             row = {"sequence": sequence, "method": method, "pass": pass_, "trajectory": None, "num_frames": 0,
                    "num_estimated": 0, "success": False, "error": f"ingest failed: {error}"}
             write_manifest("evaluations", [row], out, {"fingerprint": fp})
+            self.ctx.layout.plot(self.label, sequence).unlink(missing_ok=True)
             return UnitResult([out], "not evaluated: its ingest failed")
 
         return Unit(self.name, sequence, fp, work, qualifier=self.label, params=self.params)
@@ -138,6 +179,7 @@ class EvaluateStep(Stage):
             row = {"sequence": sequence, "method": method, "pass": pass_, "trajectory": None, "num_frames": 0,
                    "num_estimated": 0, "success": False, "error": error}
             write_manifest("evaluations", [row], self.ctx.layout.evaluation(self.label, sequence))
+            self.ctx.layout.plot(self.label, sequence).unlink(missing_ok=True)  # never show an older picture
 
         return record
 
@@ -154,6 +196,11 @@ class EvaluateStep(Stage):
         table = to_table("evaluations", rows)
         write_manifest("evaluations", table, self.ctx.layout.report(self.label, ".parquet"))
         self.summary = summarize_evaluations(table)
-        atomic_write_text(self.ctx.layout.report(self.label, ".md"), self.summary.markdown())
+        plots = {}
+        for sequence in sorted(self.planned_names):
+            plot = self.ctx.layout.plot(self.label, sequence)
+            if plot.exists():
+                plots[sequence] = plot.relative_to(plot.parent.parent).as_posix()  # relative to reports/
+        atomic_write_text(self.ctx.layout.report(self.label, ".md"), self.summary.markdown(plots))
         print_result(self.summary.rich_table())
         log.info("report: %s", self.ctx.layout.report(self.label, ".md"))

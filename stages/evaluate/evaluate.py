@@ -12,6 +12,12 @@ The rules (DESIGN section 5):
    ``success_threshold_cm`` and every ground-truth frame estimated.
 5. RPE (alignment-free): over pairs of consecutive frames (frame i and i + 1) that both have ground
    truth, the error of the estimated relative motion; RMSE of its translation (cm) and angle (deg).
+6. Rotation error: after one rotation alignment (the chordal L2 mean of R_gt R_est^T projected to
+   SO(3)), the mean and median angle between true and estimated camera rotations (deg).
+7. Trivial reference: the SE(3) ATE of a camera that never moves (RMS distance of the true camera
+   centres from their mean, cm). A result whose ATE is not clearly below it
+   (``ate_se3 >= trivial_fraction * trivial_ate``) is marked ``trivial``: on a sequence where the camera
+   mostly rotates, a useless estimate can pass the 10 cm rule.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ from manifests import column_to_matrices
 from stages.common import Trajectory, interpolate_trajectory, read_tum_trajectory
 
 from .alignment import DEGENERATE_VARIANCE
-from .metrics import absolute_trajectory_error, relative_pose_errors
+from .metrics import absolute_trajectory_error, relative_pose_errors, rotation_errors, trivial_ate
 
 logger = logging.getLogger("syncpose.evaluate")
 
@@ -40,10 +46,12 @@ M_TO_CM = 100.0
 class EvaluateConfig:
     """success_threshold_cm: SE(3) ATE below this (and full coverage) is a success (ETH3D shows larger
     errors as "fail"); match_tolerance_s: how close an estimated pose's timestamp must be to a frame's
-    for the frame to count as estimated."""
+    for the frame to count as estimated; trivial_fraction: a result whose SE(3) ATE is at least this
+    fraction of the trivial reference is marked trivial."""
 
     success_threshold_cm: float = 10.0
     match_tolerance_s: float = 1e-3
+    trivial_fraction: float = 0.5
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -69,14 +77,81 @@ def trajectory_from_poses(poses: pa.Table) -> Trajectory:
     return Trajectory(ts, mats)
 
 
-def count_estimated(estimate_ts: np.ndarray, query_ts: np.ndarray, tolerance_s: float) -> int:
-    """How many of ``query_ts`` [M] have an ``estimate_ts`` [N] (sorted) within ``tolerance_s``."""
+def estimated_mask(estimate_ts: np.ndarray, query_ts: np.ndarray, tolerance_s: float) -> np.ndarray:
+    """[M] bool: which of ``query_ts`` [M] have an ``estimate_ts`` [N] (sorted) within ``tolerance_s``."""
     if len(estimate_ts) == 0 or len(query_ts) == 0:
-        return 0
+        return np.zeros(len(query_ts), dtype=bool)
     hi = np.searchsorted(estimate_ts, query_ts).clip(0, len(estimate_ts) - 1)
     lo = (hi - 1).clip(0, len(estimate_ts) - 1)
     nearest = np.minimum(np.abs(estimate_ts[hi] - query_ts), np.abs(estimate_ts[lo] - query_ts))
-    return int(np.sum(nearest <= tolerance_s))
+    return nearest <= tolerance_s
+
+
+def count_estimated(estimate_ts: np.ndarray, query_ts: np.ndarray, tolerance_s: float) -> int:
+    """How many of ``query_ts`` [M] have an ``estimate_ts`` [N] (sorted) within ``tolerance_s``."""
+    return int(estimated_mask(estimate_ts, query_ts, tolerance_s).sum())
+
+
+@dataclass(frozen=True)
+class AlignedEstimate:
+    """An estimate compared with the ground truth at the ground-truth frames (for metrics and plots).
+
+    timestamps: [M] of the frames with ground truth; gt_world_from_cam: [M x 4 x 4];
+    est_positions: [M x 3] estimated camera centres (interpolated, ends held) after the SE(3) alignment;
+    position_errors: [M] metres after that alignment; rotation_errors: [M] radians after the rotation
+    alignment; estimated: [M] bool, a real estimated pose within the match tolerance (not interpolated).
+    """
+
+    timestamps: np.ndarray
+    gt_world_from_cam: np.ndarray
+    est_world_from_cam: np.ndarray
+    est_positions: np.ndarray
+    position_errors: np.ndarray
+    rotation_errors: np.ndarray
+    estimated: np.ndarray
+
+
+def _ground_truth(frames: pa.Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(all gt poses [N x 4 x 4], has_gt [N], frame timestamps [N]) in frame-index order."""
+    gt_all, has_gt = column_to_matrices(frames.column("gt_world_from_cam"))
+    frame_ts = np.asarray(frames.column("timestamp").to_numpy(), dtype=np.float64)
+    order = np.argsort(np.asarray(frames.column("index").to_numpy()), kind="stable")
+    return gt_all[order], has_gt[order], frame_ts[order]
+
+
+def align_estimate(gt_ts: np.ndarray, gt: np.ndarray, estimate: Trajectory,
+                   conf: EvaluateConfig = EvaluateConfig()) -> AlignedEstimate:
+    """Interpolate ``estimate`` at the ground-truth timestamps (ends held) and align it (ETH3D's rules).
+
+    Args:
+        gt_ts: [M] timestamps of the frames with ground truth; gt: [M x 4 x 4] their world_from_cam.
+        estimate: a non-empty, finite trajectory overlapping ``gt_ts``.
+    """
+    est, _ = interpolate_trajectory(estimate, gt_ts, max_gap=None, hold_ends=True)  # valid everywhere
+    gt_pos, est_pos = gt[:, :3, 3], est[:, :3, 3]
+    _, align = absolute_trajectory_error(gt_pos, est_pos, with_scale=False)
+    aligned = align.apply(est_pos)
+    rot_err, _ = rotation_errors(gt[:, :3, :3], est[:, :3, :3])
+    return AlignedEstimate(
+        timestamps=gt_ts, gt_world_from_cam=gt, est_world_from_cam=est, est_positions=aligned,
+        position_errors=np.linalg.norm(gt_pos - aligned, axis=1), rotation_errors=rot_err,
+        estimated=estimated_mask(estimate.timestamps, gt_ts, conf.match_tolerance_s),
+    )
+
+
+def compare_with_ground_truth(frames: pa.Table, estimate: Trajectory | None,
+                              conf: EvaluateConfig = EvaluateConfig()) -> AlignedEstimate | None:
+    """:func:`align_estimate` on a sequence's frames; None where :func:`evaluate_trajectory` would not
+    evaluate (no ground truth, no or a non-finite estimate, no common time span)."""
+    gt_all, has_gt, frame_ts = _ground_truth(frames)
+    gt_ts, gt = frame_ts[has_gt], gt_all[has_gt]
+    if not len(gt_ts) or estimate is None or len(estimate) == 0:
+        return None
+    if not np.isfinite(estimate.world_from_cam).all() or not np.isfinite(estimate.timestamps).all():
+        return None
+    if estimate.timestamps[-1] < gt_ts[0] or estimate.timestamps[0] > gt_ts[-1]:
+        return None
+    return align_estimate(gt_ts, gt, estimate, conf)
 
 
 def _empty_row(sequence: str, method: str, pass_: int | None, source: str) -> dict[str, Any]:
@@ -92,6 +167,10 @@ def _empty_row(sequence: str, method: str, pass_: int | None, source: str) -> di
         "sim3_scale": None,
         "rpe_trans_cm": None,
         "rpe_rot_deg": None,
+        "rot_err_mean_deg": None,
+        "rot_err_median_deg": None,
+        "trivial_ate_cm": None,
+        "trivial": None,
         "success": False,
         "error": None,
     }
@@ -126,10 +205,7 @@ def evaluate_trajectory(
         raise ValueError(f"frames table holds sequences {sorted(names)}, expected only {sequence!r}")
     row = _empty_row(sequence, method, pass_, source)
 
-    gt_all, has_gt = column_to_matrices(frames.column("gt_world_from_cam"))
-    frame_ts = np.asarray(frames.column("timestamp").to_numpy(), dtype=np.float64)
-    order = np.argsort(np.asarray(frames.column("index").to_numpy()), kind="stable")
-    gt_all, has_gt, frame_ts = gt_all[order], has_gt[order], frame_ts[order]
+    gt_all, has_gt, frame_ts = _ground_truth(frames)
     gt_ts, gt = frame_ts[has_gt], gt_all[has_gt]
     row["num_frames"] = int(has_gt.sum())
 
@@ -150,7 +226,8 @@ def evaluate_trajectory(
             f"the ground truth's [{gt_ts[0]:.3f}, {gt_ts[-1]:.3f}]; is it in the same clock?"
         )
 
-    row["num_estimated"] = count_estimated(estimate.timestamps, gt_ts, conf.match_tolerance_s)
+    aligned = align_estimate(gt_ts, gt, estimate, conf)
+    row["num_estimated"] = int(aligned.estimated.sum())
     if row["num_estimated"] < row["num_frames"]:
         logger.warning(
             "%s (%s): %d of %d ground-truth frames have no estimated pose within %.0f ms of their image "
@@ -158,11 +235,14 @@ def evaluate_trajectory(
             sequence, method, row["num_frames"] - row["num_estimated"], row["num_frames"],
             1000 * conf.match_tolerance_s,
         )
-    est, _ = interpolate_trajectory(estimate, gt_ts, max_gap=None, hold_ends=True)  # valid everywhere
+    est = aligned.est_world_from_cam
     gt_pos, est_pos = gt[:, :3, 3], est[:, :3, 3]
 
-    ate_se3, _ = absolute_trajectory_error(gt_pos, est_pos, with_scale=False)
-    row["ate_se3_cm"] = ate_se3 * M_TO_CM
+    row["ate_se3_cm"] = float(np.sqrt(np.mean(aligned.position_errors**2))) * M_TO_CM
+    row["rot_err_mean_deg"] = float(np.degrees(np.mean(aligned.rotation_errors)))
+    row["rot_err_median_deg"] = float(np.degrees(np.median(aligned.rotation_errors)))
+    row["trivial_ate_cm"] = trivial_ate(gt_pos) * M_TO_CM
+    row["trivial"] = bool(row["ate_se3_cm"] >= conf.trivial_fraction * row["trivial_ate_cm"])
     spread = float(np.mean(np.sum((est_pos - est_pos.mean(axis=0)) ** 2, axis=1)))
     if spread > DEGENERATE_VARIANCE:
         ate_sim3, sim3 = absolute_trajectory_error(gt_pos, est_pos, with_scale=True)
@@ -180,9 +260,10 @@ def evaluate_trajectory(
         row["ate_se3_cm"] < conf.success_threshold_cm and row["num_estimated"] == row["num_frames"]
     )
     logger.info(
-        "%s (%s): ATE SE(3) %.3f cm, Sim(3) %s cm, %d/%d frames estimated: %s",
-        sequence, method, row["ate_se3_cm"],
-        "n/a" if row["ate_sim3_cm"] is None else f"{row['ate_sim3_cm']:.3f}",
+        "%s (%s): ATE SE(3) %.3f cm (trivial reference %.3f cm%s), Sim(3) %s cm, rotation %.2f deg, "
+        "%d/%d frames estimated: %s",
+        sequence, method, row["ate_se3_cm"], row["trivial_ate_cm"], ", trivial" if row["trivial"] else "",
+        "n/a" if row["ate_sim3_cm"] is None else f"{row['ate_sim3_cm']:.3f}", row["rot_err_mean_deg"],
         row["num_estimated"], row["num_frames"], "success" if row["success"] else "fail",
     )
     return row

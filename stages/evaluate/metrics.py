@@ -46,3 +46,37 @@ def relative_pose_errors(
 
     error = np.linalg.inv(relative(gt_first, gt_second)) @ relative(est_first, est_second)
     return np.linalg.norm(error[:, :3, 3], axis=1), rotation_angle(error[:, :3, :3])
+
+
+def project_to_so3(matrix: np.ndarray) -> np.ndarray:
+    """The rotation nearest (Frobenius) to a [3 x 3] matrix, by SVD with the determinant fixed to +1."""
+    U, _, Vt = np.linalg.svd(np.asarray(matrix, dtype=np.float64))
+    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    return U @ S @ Vt
+
+
+def rotation_errors(gt_rotations: np.ndarray, est_rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Absolute rotation errors after one rotation alignment.
+
+    The alignment is the chordal L2 mean of R_gt,i R_est,i^T projected to SO(3) -- the rotation A that
+    minimises sum_i ||R_gt,i - A R_est,i||_F^2 -- so an estimate in a rotated world frame has no error.
+
+    Args:
+        gt_rotations, est_rotations: [N x 3 x 3] camera-to-world rotations at the same timestamps.
+
+    Returns:
+        angles [N] (radians, angle of R_gt,i^T A R_est,i) and the alignment A [3 x 3].
+    """
+    gt = np.asarray(gt_rotations, dtype=np.float64)
+    est = np.asarray(est_rotations, dtype=np.float64)
+    align = project_to_so3(np.einsum("nij,nkj->ik", gt, est) / len(gt))
+    error = np.swapaxes(gt, 1, 2) @ align @ est
+    return rotation_angle(error), align
+
+
+def trivial_ate(gt_positions: np.ndarray) -> float:
+    """SE(3) ATE (metres) of a camera that never moves: the RMS distance of the true camera centres from
+    their mean (the best a single held pose can score after alignment). Small on sequences that mostly
+    rotate, where a useless estimate can pass an ATE threshold."""
+    p = np.asarray(gt_positions, dtype=np.float64)
+    return float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1))))

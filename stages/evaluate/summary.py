@@ -7,12 +7,16 @@ be evaluated, or whose estimate lacks frames, contributes 0. Its ATE is still re
 held-pose penalty), but a degenerate estimate -- one pose held for the whole sequence has an ATE equal
 to the spread of the true camera centres, small on sequences that mostly rotate -- must never earn
 more credit than a complete one.
+
+Trivial results: a row whose SE(3) ATE is not clearly below the trivial reference (the ATE of a camera
+that never moves, ``trivial_ate_cm``) is marked "(trivial)": it may be a success by the numbers and
+still say nothing about the estimate. The totals count them (``trivial``).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import pyarrow as pa
@@ -37,6 +41,10 @@ class SequenceResult:
     rpe_rot_deg: float | None
     success: bool
     error: str | None
+    rot_err_mean_deg: float | None = None
+    rot_err_median_deg: float | None = None
+    trivial_ate_cm: float | None = None
+    trivial: bool | None = None
 
     @property
     def status(self) -> str:
@@ -56,6 +64,7 @@ class MethodTotals:
     evaluated: int
     successes: int
     auc: dict[float, float]
+    trivial: int = 0  # evaluated rows marked trivial (ATE not clearly below the trivial reference)
 
     @property
     def label(self) -> str:
@@ -76,7 +85,7 @@ def _fmt(value: float | None, digits: int = 2) -> str:
 
 SEQUENCE_HEADERS = (
     "sequence", "method", "frames", "estimated", "ATE SE(3) cm", "ATE Sim(3) cm", "scale", "RPE cm", "RPE deg",
-    "result",
+    "rot mean deg", "rot median deg", "trivial ATE cm", "result",
 )
 
 
@@ -115,22 +124,28 @@ class EvaluationSummary:
 
     def _cells(self, r: SequenceResult) -> list[str]:
         result = r.status if r.error is None else f"error: {r.error}"
+        if r.trivial and r.error is None:
+            result += " (trivial)"
         label = r.method if r.pass_ is None else f"{r.method} (pass {r.pass_})"
         return [
             r.sequence, label, str(r.num_frames), str(r.num_estimated), _fmt(r.ate_se3_cm), _fmt(r.ate_sim3_cm),
-            _fmt(r.sim3_scale, 4), _fmt(r.rpe_trans_cm), _fmt(r.rpe_rot_deg), result,
+            _fmt(r.sim3_scale, 4), _fmt(r.rpe_trans_cm), _fmt(r.rpe_rot_deg), _fmt(r.rot_err_mean_deg),
+            _fmt(r.rot_err_median_deg), _fmt(r.trivial_ate_cm), result,
         ]
 
     def _total_headers(self) -> list[str]:
-        return ["method", "sequences", "evaluated", "successes"] + [f"AUC@{t:g}cm" for t in self.thresholds_cm]
+        return ["method", "sequences", "evaluated", "successes"] + [f"AUC@{t:g}cm" for t in self.thresholds_cm] + [
+            "trivial"
+        ]
 
     def _total_cells(self, t: MethodTotals) -> list[str]:
         return [t.label, str(t.num_sequences), str(t.evaluated), str(t.successes)] + [
             f"{t.auc[thr]:.2f}" for thr in self.thresholds_cm
-        ]
+        ] + [str(t.trivial)]
 
-    def markdown(self) -> str:
-        """A Markdown report: a totals table (counts, AUC per threshold) then one row per sequence."""
+    def markdown(self, plots: Mapping[str, str] | None = None) -> str:
+        """A Markdown report: a totals table (counts, AUC per threshold, trivial results) then one row per
+        sequence; ``plots`` (sequence -> path relative to the report) adds a link to each sequence's picture."""
 
         def table(headers: Sequence[str], body: list[list[str]]) -> list[str]:
             esc = [[c.replace("|", "\\|") for c in row] for row in body]
@@ -143,11 +158,20 @@ class EvaluationSummary:
         lines += [
             "",
             "AUC@thr = sum over sequences of max(0, thr - SE(3) ATE in cm); unevaluated sequences add 0.",
+            "trivial: the SE(3) ATE is not clearly below the trivial reference (the ATE of a camera that never "
+            "moves, `trivial ATE cm`); such a result says little even when it counts as a success.",
             "",
             "## Sequences",
             "",
         ]
-        lines += table(SEQUENCE_HEADERS, [self._cells(r) for r in self.rows])
+        headers = list(SEQUENCE_HEADERS)
+        body = [self._cells(r) for r in self.rows]
+        if plots:
+            headers.append("plot")
+            for cells, r in zip(body, self.rows):
+                link = plots.get(r.sequence)
+                cells.append(f"[png]({link})" if link else "-")
+        lines += table(headers, body)
         return "\n".join(lines) + "\n"
 
     def rich_table(self) -> Table:
@@ -155,13 +179,14 @@ class EvaluationSummary:
         table = Table(title="Evaluation", caption="; ".join(
             f"{t.label}: {t.successes}/{t.num_sequences} succeeded, "
             + ", ".join(f"AUC@{thr:g}cm {t.auc[thr]:.2f}" for thr in self.thresholds_cm)
+            + (f", {t.trivial} trivial" if t.trivial else "")
             for t in self.totals
         ))
         for h in SEQUENCE_HEADERS:
             table.add_column(h, justify="left" if h in ("sequence", "method", "result") else "right")
         styles = {"ok": "green", "fail": "red", "error": "yellow"}
         for r in self.rows:
-            table.add_row(*self._cells(r), style=styles[r.status])
+            table.add_row(*self._cells(r), style="magenta" if r.trivial and r.error is None else styles[r.status])
         return table
 
 
@@ -173,7 +198,8 @@ def summarize_evaluations(table: pa.Table, thresholds_cm: Sequence[float] = (2.0
             sequence=d["sequence"], method=d["method"], pass_=d["pass"], num_frames=d["num_frames"],
             num_estimated=d["num_estimated"], ate_se3_cm=d["ate_se3_cm"], ate_sim3_cm=d["ate_sim3_cm"],
             sim3_scale=d["sim3_scale"], rpe_trans_cm=d["rpe_trans_cm"], rpe_rot_deg=d["rpe_rot_deg"],
-            success=bool(d["success"]), error=d["error"],
+            success=bool(d["success"]), error=d["error"], rot_err_mean_deg=d["rot_err_mean_deg"],
+            rot_err_median_deg=d["rot_err_median_deg"], trivial_ate_cm=d["trivial_ate_cm"], trivial=d["trivial"],
         )
         for d in table.to_pylist()
     ]
@@ -190,6 +216,7 @@ def summarize_evaluations(table: pa.Table, thresholds_cm: Sequence[float] = (2.0
             evaluated=sum(r.ate_se3_cm is not None for r in members),
             successes=sum(r.success for r in members),
             auc={t: _auc(members, t) for t in thresholds},
+            trivial=sum(bool(r.trivial) and r.ate_se3_cm is not None for r in members),
         )
         for (method, pass_), members in groups.items()
     ]
