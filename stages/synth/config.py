@@ -99,6 +99,12 @@ class SensorConfig:
     auto_exposure: float = 0.15
     exposure_jitter: float = 0.05
     exposure_time_s: float = 0.008
+    # Depth camera offset from the colour camera that the dataset's registration ignores (rigs with
+    # separate colour and depth cameras): translation in metres and rotation (x, y, z axis angles) in
+    # degrees, applied as colour_from_depth. Depth is measured from the offset camera but stored on the
+    # colour pixel grid as if both were one camera.
+    depth_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    depth_offset_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     @classmethod
     def ideal(cls) -> "SensorConfig":
@@ -167,7 +173,7 @@ def config_to_dict(config: SynthConfig) -> dict[str, Any]:
 def config_from_dict(data: dict[str, Any]) -> SynthConfig:
     """Inverse of ``config_to_dict``; unknown keys raise ``ValueError`` naming them."""
 
-    def build(cls: type, values: dict[str, Any]) -> Any:
+    def build(cls: type, values: dict[str, Any]) -> Any:  # missing keys take their defaults (older records)
         names = {f.name: f for f in dataclasses.fields(cls)}
         unknown = set(values) - set(names)
         if unknown:

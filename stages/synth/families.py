@@ -4,7 +4,9 @@
 longer exposure (motion blur). ``low_texture``: nearly uniform paint everywhere. ``repetitive_texture``:
 identical tiles, wallpaper and checkers. ``lighting_change``: lights dimming and switching with a lagging
 auto exposure. ``depth_holes``: IR-absorbing patches, dark and glossy objects, short range, large
-grazing loss. ``long_loop``: a long sequence going round the room twice (revisits).
+grazing loss. ``long_loop``: a long sequence going round the room twice (revisits). ``misregistered_depth``:
+the depth camera sits a few millimetres and a fraction of a degree off the colour camera (the registration
+ignores it) and depth noise grows twice as fast with distance: the bias of real RGB-D rigs.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ FAMILIES: tuple[str, ...] = (
     "lighting_change",
     "depth_holes",
     "long_loop",
+    "misregistered_depth",
 )
 
 DEFAULT_FRAMES = 150
@@ -47,6 +50,9 @@ def _family_parts(family: str) -> tuple[SceneConfig, TrajectoryConfig, SensorCon
         scene = dataclasses.replace(scene, ir_absorbing=0.25, dark_fraction=0.35, specular_fraction=0.35)
         sensor = dataclasses.replace(sensor, max_range_m=4.0, grazing_angle_deg=65.0, speckle_dropout=0.03,
                                      specular_dropout=0.25, dark_albedo=0.06)
+    elif family == "misregistered_depth":
+        sensor = dataclasses.replace(sensor, depth_offset_m=(0.012, -0.006, 0.004), depth_offset_deg=(0.4, -0.3, 0.5),
+                                     depth_noise_quadratic=0.0028)
     elif family == "long_loop":
         traj = dataclasses.replace(traj, loops=2.0, speed_mps=0.3)
         frames = LONG_LOOP_FRAMES

@@ -33,7 +33,7 @@ from stages.common import Trajectory, format_tum_trajectory
 from stages.common.progress import track
 
 from .camera_path import CameraPath
-from .config import SynthConfig, config_to_dict
+from .config import SynthConfig, config_from_dict, config_to_dict
 from .families import FAMILIES, family_config
 from .lighting import LightSchedule
 from .render import Renderer, rotate
@@ -88,8 +88,13 @@ def _same_record(path: Path, record: dict[str, Any]) -> bool | None:
         found = json.loads(marker.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-    keys = ("generator", "version", "seed", "config")
-    return all(found.get(k) == record[k] for k in keys)
+    keys = ("generator", "version", "seed")
+    if not all(found.get(k) == record[k] for k in keys):
+        return False
+    try:  # compared as configs, so settings added later with their defaults match older records
+        return config_from_dict(found.get("config") or {}) == config_from_dict(record["config"])
+    except (TypeError, ValueError):
+        return False
 
 
 def update_dataset_list(out_root: Path, names: Sequence[str]) -> Path:
@@ -144,6 +149,18 @@ def prepare_sequence(config: SynthConfig, seed: int) -> SequenceSetup:
     return SequenceSetup(config, seed, ts, rel, path, scene, schedule, path.world_from_cam(rel))
 
 
+def colour_from_depth(config: SynthConfig) -> np.ndarray | None:
+    """The depth camera's pose in the colour camera's frame [4 x 4], or None when they coincide."""
+    t = np.asarray(config.sensor.depth_offset_m, dtype=np.float64)
+    angles = np.radians(np.asarray(config.sensor.depth_offset_deg, dtype=np.float64))
+    if not t.any() and not angles.any():
+        return None
+    offset = np.eye(4)
+    offset[:3, :3] = cv2.Rodrigues(angles)[0]
+    offset[:3, 3] = t
+    return offset
+
+
 def _render_into(folder: Path, config: SynthConfig, seed: int, name: str) -> None:
     """Render every frame and the text files of one sequence into ``folder`` (which exists, empty)."""
     setup = prepare_sequence(config, seed)
@@ -155,10 +172,12 @@ def _render_into(folder: Path, config: SynthConfig, seed: int, name: str) -> Non
     (folder / "rgb").mkdir()
     (folder / "depth").mkdir()
     names = [f"{t:.6f}" for t in ts]
+    depth_offset = colour_from_depth(config)
     for i in track(range(config.num_frames), description=f"Rendering {name}", total=config.num_frames):
         frame = renderer.render(poses[i], schedule(float(rel[i])))
         rng_frame = _rng(seed, 4, i)
-        depth = depth_sensor(frame, config.sensor, K[0], rng_frame)
+        depth_frame = frame if depth_offset is None else renderer.render(poses[i] @ depth_offset, schedule(float(rel[i])))
+        depth = depth_sensor(depth_frame, config.sensor, K[0], rng_frame)
 
         def project_at(points: np.ndarray, tau: float, t0: float = float(rel[i])) -> np.ndarray:
             return _project(path.world_from_cam(np.array([t0 + tau]))[0], K, points)
