@@ -11,17 +11,19 @@ ROOT        ?=
 STAGE       ?= ingest
 FORMAT      ?= tum
 ARGS        ?=
+METHODS     ?= syncpose,colmap,glomap,orbslam3,open3d
 STAMP       := $(VENV)/.installed
 
 ROOT_ARG    := $(if $(ROOT),--root $(ROOT),)
 
-.PHONY: install annotate stage export status evaluate test test-slow benchmark clean-venv help
+.PHONY: install annotate stage export status evaluate test test-slow benchmark benchmark-speed benchmark-accuracy benchmark-methods clean-venv help
 
 help:
 	@echo "make annotate [DATASET=demo|eth3d|tum|folder ROOT=PATH]   run the whole plan"
 	@echo "make stage STAGE=<stage> DATASET=<name>                    run one stage"
 	@echo "make export DATASET=<name> FORMAT=tum|colmap|nerfstudio|scannet"
-	@echo "make status DATASET=<name>    make test    make benchmark"
+	@echo "make status DATASET=<name>    make test    make benchmark    make benchmark-speed    make benchmark-accuracy"
+	@echo "make benchmark-methods DATASET=<name> [METHODS=syncpose,colmap,glomap,orbslam3,open3d]"
 
 install: $(STAMP)
 
@@ -61,6 +63,17 @@ test-slow: install
 
 benchmark: install
 	$(BIN)/python benchmarks/run_all.py $(ARGS)
+
+benchmark-speed: install
+	$(BIN)/python benchmarks/estimate_benchmark.py $(ARGS)
+
+benchmark-accuracy: install
+	$(BIN)/python benchmarks/accuracy_benchmark.py $(ARGS)
+
+# Every method on every sequence of the run (resumable); a sequence that fails to ingest does not stop it.
+benchmark-methods: install
+	-$(BIN)/syncpose ingest --dataset $(DATASET) $(ROOT_ARG) --run-dir $(RUN_DIR)
+	$(BIN)/python benchmarks/methods_benchmark.py --run-dir $(RUN_DIR) --methods $(METHODS) $(ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-BENCHMARKS = ("sync_benchmark", "render_benchmark")
+BENCHMARKS = ("sync_benchmark", "render_benchmark", "estimate_benchmark", "accuracy_benchmark")
 
 
 def main(argv: list[str] | None = None) -> int:

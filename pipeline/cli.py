@@ -19,7 +19,7 @@ from stages.export import ExportFormat
 from stages.ingest import DownloadConfig, DownloadError, download_eth3d
 
 from . import __version__
-from .config import PRESETS, DatasetName, RunConfig
+from .config import PRESETS, DatasetName, RunConfig, apply_setting
 from .context import RunContext
 from .layout import RunLayout, safe_name
 from .lock import RunDirBusy, RunDirLock
@@ -29,6 +29,8 @@ from .runner import StageReport, remove_stale_temporaries, run_stage, unit_state
 from .state import StateStore
 from .status import status_table
 from .steps import EvaluateStep, ExportStep, IngestStep
+from .steps.baseline_step import BaselineStep
+from .steps.estimate_steps import ESTIMATOR_STAGES, estimate_label, estimator_steps
 from .steps.sources import GT, pose_labels, resolve_source
 
 log = logging.getLogger("syncpose.cli")
@@ -42,11 +44,30 @@ app = typer.Typer(
 
 
 class StageName(str, enum.Enum):
-    """Stages of the annotate plan, in order (the pose-estimator stages join in a later release)."""
+    """Stages of the annotate plan, in order."""
 
     ingest = "ingest"
+    features = "features"
+    match = "match"
+    sync = "sync"
+    refine = "refine"
     export = "export"
     evaluate = "evaluate"
+
+
+class Method(str, enum.Enum):
+    """Who estimates the poses: syncpose's own estimator stages, or a baseline in the same harness."""
+
+    syncpose = "syncpose"
+    colmap = "colmap"
+    glomap = "glomap"
+    open3d = "open3d"
+    orbslam3 = "orbslam3"
+
+
+class Backend(str, enum.Enum):
+    rootsift = "rootsift"
+    syncmatch = "syncmatch"
 
 
 class ImageCheck(str, enum.Enum):
@@ -72,6 +93,9 @@ VerifyOpt = Annotated[Optional[ImageCheck], typer.Option("--verify-images", help
 BaseUrlOpt = Annotated[Optional[str], typer.Option("--base-url", help="ETH3D SLAM base URL (for mirrors).")]
 FormatOpt = Annotated[ExportFormat, typer.Option("--format", "-f", help="Export format.")]
 SourceOpt = Annotated[Source, typer.Option("--source", help="Estimated poses of this run, or the dataset's ground truth.")]
+BackendOpt = Annotated[Optional[Backend], typer.Option("--backend", help="Feature backend of the estimator (default: the run's saved setting, else rootsift).")]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override an estimator setting, e.g. --set match.candidates.window=6 --set refine.method=none (saved with the run).")]
+CheckpointOpt = Annotated[Optional[Path], typer.Option("--checkpoint", help="Backbone checkpoint for --backend syncmatch (default: random initialisation).")]
 PosesOpt = Annotated[Optional[str], typer.Option("--poses", help="Poses label '<method>-pass<k>' (default: the newest in the run).")]
 
 
@@ -127,6 +151,7 @@ def _new_config(dataset: DatasetName | None, root: Path | None, run_dir: Path | 
                        sequences=_split(sequences), seed=seed)
     if saved is not None:
         config.ingest, config.download, config.evaluate = saved.ingest, saved.download, saved.evaluate
+        config.estimate, config.baselines = saved.estimate, saved.baselines
     if base_url:
         config.download.base_url = base_url
     if verify_images is not None:
@@ -324,6 +349,30 @@ def status(run_dir: RunDirOpt = None, dataset: DatasetOpt = None, verbose: Verbo
     print_result(status_table(RunContext(config)))
 
 
+def _apply_estimator_options(config: RunConfig, backend: Backend | None, checkpoint: Path | None,
+                             settings: list[str] | None = None) -> None:
+    for item in settings or []:
+        try:
+            apply_setting(config.estimate, item)
+        except ValueError as exc:
+            raise _fail(f"--set {item}: {exc}") from exc
+    if backend is not None:
+        config.estimate.features.backend = backend.value
+    if checkpoint is not None:
+        if not checkpoint.is_file():
+            raise _fail(f"{checkpoint}: --checkpoint is not a file")
+        config.estimate.features.checkpoint = str(checkpoint.resolve())
+
+
+def _estimate(ctx: RunContext, chosen: list[str], force: bool, dry_run: bool, pass_: int = 0) -> list[StageReport]:
+    """Run the chosen estimator stages of one pass."""
+    reports = []
+    for step in estimator_steps(ctx, pass_):
+        if step.name in chosen:
+            reports.append(_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run))
+    return reports
+
+
 @app.command()
 def annotate(
     dataset: DatasetOpt = DatasetName.demo, root: RootOpt = None, run_dir: RunDirOpt = None,
@@ -331,12 +380,15 @@ def annotate(
     from_stage: Annotated[StageName, typer.Option("--from", help="First stage to run.")] = StageName.ingest,
     until_stage: Annotated[StageName, typer.Option("--until", help="Last stage to run.")] = StageName.evaluate,
     formats: Annotated[str, typer.Option("--formats", help="Comma-separated export formats.")] = "tum,colmap,nerfstudio,scannet",
+    backend: BackendOpt = None, checkpoint: CheckpointOpt = None, settings: SetOpt = None,
+    method: Annotated[Method, typer.Option("--method", help="syncpose (the estimator stages) or a baseline: colmap, glomap, open3d, orbslam3 (needs pip install syncpose[orbslam3]).")] = Method.syncpose,
+    orb_vocabulary: Annotated[Optional[Path], typer.Option("--orb-vocabulary", help="ORBvoc.txt for --method orbslam3 (default: one built from the dataset's own frames).")] = None,
     force: ForceOpt = False, dry_run: DryRunOpt = False, seed: SeedOpt = 0, base_url: BaseUrlOpt = None,
     verify_images: VerifyOpt = None, verbose: VerboseOpt = False,
 ) -> None:
-    """Run the whole plan for a dataset: ingest, estimate poses, export, evaluate."""
+    """Run the whole plan for a dataset: ingest, features, match, sync, refine, export, evaluate."""
     order = list(StageName)
-    chosen = order[order.index(from_stage): order.index(until_stage) + 1]
+    chosen = [s.value for s in order[order.index(from_stage): order.index(until_stage) + 1]]
     if not chosen:
         raise _fail(f"--from {from_stage.value} comes after --until {until_stage.value}")
     try:
@@ -344,27 +396,79 @@ def annotate(
     except ValueError as exc:
         raise _fail(f"--formats: {exc}") from exc
     config = _new_config(dataset, root, run_dir, sequences, seed, base_url, verify_images, force)
+    _apply_estimator_options(config, backend, checkpoint, settings)
     ctx = _start(config, verbose, "annotate", dry_run)
     reports: list[StageReport] = []
-    if StageName.ingest in chosen:
+    if StageName.ingest.value in chosen:
         reports.append(_guard(run_stage, IngestStep(ctx, force=force), ctx.layout, force=force, dry_run=dry_run,
                               on_planned=config.save))
     elif not dry_run:
         config.save()
-    log.warning("No pose estimator is installed yet: the SyncMatch stages (features, match, sync, finetune) "
-                "join this plan in a later release, so no poses are estimated. Ground truth can be "
-                "converted with `syncpose export --source gt`.")
-    labels = [label for label in pose_labels(ctx) if label != GT]
-    if not labels and any(s in chosen for s in (StageName.export, StageName.evaluate)):
-        log.info("Skipping export and evaluate: no estimated poses in %s", ctx.layout.manifests / "poses")
-    for label in labels:
-        pose_source = resolve_source(ctx, Source.poses.value, label)
-        if StageName.export in chosen:
+    if method is Method.syncpose:
+        reports.extend(_estimate(ctx, chosen, force, dry_run))
+        label = estimate_label(config.estimate.features.backend, 0)
+    else:
+        if orb_vocabulary is not None:
+            config.baselines.orbslam3.vocabulary = str(orb_vocabulary.resolve())
+        step = BaselineStep(ctx, method.value, config.baselines)
+        if step.unavailable:
+            raise _fail(f"--method {method.value}: {step.unavailable}")
+        if any(s in chosen for s in ESTIMATOR_STAGES):
+            reports.append(_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run))
+        label = step.label
+    labels = [label] if label in pose_labels(ctx) else []
+    if not labels and any(s in chosen for s in ("export", "evaluate")):
+        log.info("Skipping export and evaluate: no %s poses in %s", label, ctx.layout.manifests / "poses")
+    for name in labels:
+        pose_source = resolve_source(ctx, Source.poses.value, name)
+        if "export" in chosen:
             for fmt in export_formats:
                 reports.append(_guard(run_stage, ExportStep(ctx, fmt, pose_source), ctx.layout, force=force, dry_run=dry_run))
-        if StageName.evaluate in chosen:
+        if "evaluate" in chosen:
             reports.append(_guard(run_stage, EvaluateStep(ctx, source=pose_source), ctx.layout, force=force, dry_run=dry_run))
+    if not dry_run:
+        _print_quality(ctx, labels)
     _finish(reports)
+
+
+def _print_quality(ctx: RunContext, labels: list[str]) -> None:
+    """One line per sequence: the estimator's own verdict (no ground truth used)."""
+    for label in labels:
+        for sequence in ctx.ingested_sequences():
+            path = ctx.layout.quality(label, sequence)
+            if not path.exists():
+                continue
+            row = read_manifest(path, "quality").to_pylist()[0]
+            verdict = f"LIKELY FAILED ({row['reason']})" if row["likely_failed"] else "looks ok"
+            log.info("quality %s %s: %s; %d/%d frames registered, %d loops, refinement %s, %.1f s",
+                     label, sequence, verdict, row["num_frames"] - row["frames_interpolated"], row["num_frames"],
+                     row["loops_accepted"], row["refinement"], row["runtime_s"] or 0.0)
+
+
+def _stage_command(stage: str):  # noqa: ANN202 - builds one typer command per estimator stage
+    def command(
+        dataset: DatasetOpt = None, run_dir: RunDirOpt = None, sequences: SequencesOpt = None,
+        backend: BackendOpt = None, checkpoint: CheckpointOpt = None, settings: SetOpt = None,
+        force: ForceOpt = False, dry_run: DryRunOpt = False, verbose: VerboseOpt = False,
+    ) -> None:
+        config = _existing_config(dataset, run_dir, sequences)
+        _apply_estimator_options(config, backend, checkpoint, settings)
+        ctx = _start(config, verbose, stage, dry_run)
+        if not dry_run:
+            config.save()
+        _finish(_estimate(ctx, [stage], force, dry_run))
+
+    command.__doc__ = {
+        "features": "Detect, describe and lift keypoints of every frame (rootsift or syncmatch backend).",
+        "match": "Register candidate pairs (window, all pairs for short sequences, retrieval loops).",
+        "sync": "Robust global synchronization, pose-based loop closures, GART re-matching, poses for every frame.",
+        "refine": "Bundle adjustment with a depth prior, kept per sequence only when held-aside matches agree.",
+    }[stage]
+    return command
+
+
+for _stage in ESTIMATOR_STAGES:
+    app.command(name=_stage)(_stage_command(_stage))
 
 
 @app.command()

@@ -16,8 +16,14 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from manifests import atomic_write_json
+from stages.baselines import BaselineConfig
 from stages.evaluate import EvaluateConfig
+from stages.features import FeatureConfig
 from stages.ingest import DownloadConfig, IngestConfig
+from stages.match import MatchStageConfig
+from stages.refine.quality import QualityConfig
+from stages.refine.refine import RefineConfig
+from stages.sync import SyncStageConfig
 
 from .fingerprint import to_plain
 from .layout import RunLayout
@@ -65,6 +71,17 @@ PRESETS: dict[DatasetName, DatasetPreset] = {
 
 
 @dataclass
+class EstimateConfig:
+    """Settings of the estimator stages (features -> match -> sync -> refine) and the quality verdict."""
+
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    match: MatchStageConfig = field(default_factory=MatchStageConfig)
+    sync: SyncStageConfig = field(default_factory=SyncStageConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    quality: QualityConfig = field(default_factory=QualityConfig)
+
+
+@dataclass
 class RunConfig:
     """Everything a run depends on besides the data itself."""
 
@@ -76,6 +93,8 @@ class RunConfig:
     ingest: IngestConfig = field(default_factory=IngestConfig)
     download: DownloadConfig = field(default_factory=DownloadConfig)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+    estimate: EstimateConfig = field(default_factory=EstimateConfig)
+    baselines: BaselineConfig = field(default_factory=BaselineConfig)
 
     @property
     def preset(self) -> DatasetPreset:
@@ -131,3 +150,28 @@ def _coerce(hint: Any, value: Any) -> Any:
     if hint is Path:
         return Path(value)
     return value
+
+
+def apply_setting(root: Any, item: str) -> None:
+    """Set one nested dataclass field from ``"a.b.c=value"`` (value as JSON, else a plain string)."""
+    key, sep, raw = item.partition("=")
+    if not sep or not key:
+        raise ValueError("expected KEY=VALUE, e.g. match.candidates.window=6")
+    *parents, name = key.split(".")
+    target = root
+    for part in parents:
+        if not dataclasses.is_dataclass(target) or not hasattr(target, part):
+            raise ValueError(f"unknown setting {key!r}")
+        target = getattr(target, part)
+    if not dataclasses.is_dataclass(target) or name not in {f.name for f in dataclasses.fields(target)}:
+        raise ValueError(f"unknown setting {key!r}")
+    try:
+        value = json.loads(raw)
+    except ValueError:
+        value = raw
+    hint = typing.get_type_hints(type(target))[name]
+    if dataclasses.is_dataclass(getattr(target, name)):
+        raise ValueError(f"{key!r} is a group of settings; set one of its fields")
+    setattr(target, name, _coerce(hint, value))
+    if hasattr(target, "__post_init__"):
+        target.__post_init__()

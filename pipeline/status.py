@@ -13,7 +13,8 @@ from stages.common import InputError
 from .context import RunContext
 from .runner import Stage, Unit, unit_state
 from .state import FAILED, StateStore, UnitRecord
-from .steps import EvaluateStep, ExportStep, IngestStep
+from .steps import BaselineStep, EvaluateStep, ExportStep, IngestStep
+from .steps.estimate_steps import ESTIMATOR_STAGES, estimator_steps
 from .steps.sources import PoseSource
 
 log = logging.getLogger("syncpose.pipeline")
@@ -30,6 +31,14 @@ def _step_for(ctx: RunContext, record: UnitRecord) -> Stage:
             return EvaluateStep(ctx, source=PoseSource(params["source"]), label=params["label"])
         return EvaluateStep(ctx, trajectories={k: Path(v) if v else None for k, v in params["trajectories"].items()},
                             label=params["label"], whole_dataset=params.get("whole_dataset"))
+    if record.stage == BaselineStep.name:
+        from stages.baselines import BaselineConfig
+
+        return BaselineStep(ctx, params["method"], BaselineConfig.from_dict(params["config"]))
+    if record.stage in ESTIMATOR_STAGES:
+        step = next(s for s in estimator_steps(ctx, int(params.get("pass", 0))) if s.name == record.stage)
+        step.label = params.get("label", step.label)
+        return step
     return IngestStep(ctx)
 
 
@@ -87,19 +96,45 @@ def status_table(ctx: RunContext) -> Table:
         sequences |= set(states.get("ingest", {}))
     else:
         sequences = {seq for col in states.values() for seq in col}
-    columns = sorted(states, key=lambda c: (["ingest", "export", "evaluate"].index(c.split()[0]) if c.split()[0] in ("ingest", "export", "evaluate") else 9, c))
+    order = ["ingest", *ESTIMATOR_STAGES, "export", "evaluate"]
+    columns = sorted(states, key=lambda c: (order.index(c.split()[0]) if c.split()[0] in order else 9, c))
     table = Table(title=f"syncpose status: {ctx.layout.root} ({ctx.config.dataset})")
     table.add_column("sequence")
     for column in columns:
         table.add_column(column)
+    has_quality = _quality_labels(ctx)
+    for label in has_quality:
+        table.add_column(f"quality {label}")
     for seq in sorted(sequences):
         cells = []
         for column in columns:
             state, error = states.get(column, {}).get(seq, ("-", None))
             text = state if error is None else f"{state}: {error}"
             cells.append(f"[{STYLE.get(state, '')}]{_escape(text)}[/]" if state in STYLE else text)
-        table.add_row(_escape(seq), *cells)
+        table.add_row(_escape(seq), *cells, *_quality_cell(ctx, seq, has_quality))
     return table
+
+
+def _quality_labels(ctx: RunContext) -> list[str]:
+    folder = ctx.layout.manifests / "quality"
+    return sorted(p.name for p in folder.iterdir() if p.is_dir()) if folder.exists() else []
+
+
+def _quality_cell(ctx: RunContext, sequence: str, labels: list[str]) -> list[str]:
+    """The estimator's own verdict per label: "ok" or "likely failed: why"."""
+    cells = []
+    for label in labels:
+        path = ctx.layout.quality(label, sequence)
+        if not path.exists():
+            cells.append("-")
+            continue
+        try:
+            row = read_manifest(path, "quality").to_pylist()[0]
+        except ManifestError as exc:
+            cells.append(_escape(f"unreadable: {exc.problem}"))
+            continue
+        cells.append(_escape(f"likely failed: {row['reason']}") if row["likely_failed"] else "[green]ok[/]")
+    return cells
 
 
 def _escape(text: str) -> str:

@@ -25,7 +25,7 @@ def test_annotate_eth3d_downloads_then_ingests_and_resumes(tmp_path: Path) -> No
     assert rows["plant_1"]["split"] == "train"
     assert rows["missing_9"]["status"] == "failed" and "download failed" in rows["missing_9"]["error"]
     assert "missing_9_mono.zip" in rows["missing_9"]["error"]
-    assert "No pose estimator is installed yet" in out
+    assert "features: 2 written" in out and "refine: 2 written" in out  # the estimator runs on what was ingested
     # Naming the sequence whose download fails still ingests the other one.
     with serve(state) as url:
         code, out = cli("ingest", "--dataset", "eth3d", "--root", data, "--run-dir", run, "--base-url", url,

@@ -1,0 +1,255 @@
+"""The estimator stages as units, one per (stage, pass, sequence): features -> match -> sync -> refine.
+
+Outputs of pass k with backend b live under the label ``b-pass<k>`` (see RunLayout). Each unit's
+fingerprint chains its input manifests' fingerprints with the settings it runs with; each output manifest
+stores its own fingerprint and the unit's run time (``runtime_s``); refine adds them up into the
+sequence's estimator runtime, which the TUM export writes as ETH3D's ``_runtime.txt``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from manifests import column_to_matrices, read_manifest, read_metadata, write_manifest
+from stages.common.feature_store import FeatureStore
+from stages.common.match_store import read_matches, write_matches
+from stages.common.poses import orthonormalize, pose_rows
+from stages.common.registration import PairRegistration, pair_rows
+from stages.features import extract_sequence
+from stages.match import match_sequence
+from stages.refine.refine import refine_sequence
+from stages.sync import synchronize_sequence
+
+from ..context import RunContext, manifest_fingerprint
+from ..fingerprint import fingerprint
+from ..runner import Stage, Unit, UnitResult, unplannable_unit
+from ..state import FAILED, StateStore
+
+log = logging.getLogger("syncpose.pipeline")
+
+ESTIMATOR_STAGES = ("features", "match", "sync", "refine")
+
+
+def estimate_label(backend: str, pass_: int) -> str:
+    return f"{backend}-pass{pass_}"
+
+
+class EstimatorStep(Stage):
+    """Shared planning: a unit per ingested sequence whose upstream unit did not fail."""
+
+    upstream: str | None = None
+
+    def __init__(self, ctx: RunContext, pass_: int = 0) -> None:
+        self.ctx = ctx
+        self.pass_ = pass_
+        self.conf = ctx.config.estimate
+        self.label = estimate_label(self.conf.features.backend, pass_)
+        self.params = {"label": self.label, "pass": pass_}
+
+    @property
+    def qualifier(self) -> str:
+        return self.label
+
+    def settings(self) -> Any:
+        raise NotImplementedError
+
+    def effective_config(self) -> dict[str, Any]:
+        return {"label": self.label, "settings": self.settings(), "seed": self.ctx.config.seed}
+
+    def plan(self) -> list[Unit]:
+        units = []
+        store = StateStore(self.ctx.layout)
+        for sequence in self.ctx.ingested_sequences():
+            if self.upstream is not None:
+                record = store.read(f"{self.upstream}/{self.label}/{sequence}")
+                if record is not None and record.status == FAILED:
+                    log.info("Skipping %s %s: its %s unit failed (%s)", self.name, sequence, self.upstream, record.error)
+                    continue
+            try:
+                units.append(self.unit(sequence))
+            except (OSError, ValueError) as exc:  # ManifestError and InputError are ValueError/Exception kinds
+                units.append(unplannable_unit(self.name, sequence, exc, self.qualifier, self.params))
+            except Exception as exc:  # noqa: BLE001 - an unreadable input fails its sequence only
+                units.append(unplannable_unit(self.name, sequence, exc, self.qualifier, self.params))
+        return units
+
+    def unit(self, sequence: str) -> Unit:
+        raise NotImplementedError
+
+    def make_unit(self, sequence: str, inputs: dict[str, str], work: Callable[[str], UnitResult]) -> Unit:
+        fp = fingerprint(self.name, {"settings": self.settings(), "seed": self.ctx.config.seed, "pass": self.pass_},
+                         inputs)
+        return Unit(self.name, sequence, fp, lambda: work(fp), qualifier=self.qualifier, params=self.params)
+
+    def meta(self, fp: str, start: float, **extra: Any) -> dict[str, str]:
+        return {"fingerprint": fp, "runtime_s": f"{time.perf_counter() - start:.3f}",
+                **{k: v if isinstance(v, str) else json.dumps(v) for k, v in extra.items()}}
+
+
+class FeaturesStep(EstimatorStep):
+    name = "features"
+
+    def settings(self) -> Any:
+        return self.conf.features
+
+    def unit(self, sequence: str) -> Unit:
+        layout = self.ctx.layout
+        inputs = {"frames": manifest_fingerprint(layout.frames(sequence))}
+
+        def work(fp: str) -> UnitResult:
+            start = time.perf_counter()
+            frames = read_manifest(layout.frames(sequence), "frames")
+            store_dir = layout.feature_store(self.label, sequence)
+            rows = extract_sequence(frames, store_dir, self.conf.features)
+            path = write_manifest("features", rows, layout.features(self.label, sequence), self.meta(fp, start))
+            kept = [r["num_keypoints"] for r in rows]
+            return UnitResult([store_dir, path], f"{len(rows)} frames, median {int(np.median(kept))} keypoints")
+
+        return self.make_unit(sequence, inputs, work)
+
+
+def _open_store(layout, label: str, sequence: str) -> FeatureStore:  # noqa: ANN001
+    return FeatureStore.from_manifest(read_manifest(layout.features(label, sequence), "features"))
+
+
+def _registrations(table) -> list[PairRegistration]:  # noqa: ANN001
+    poses, _ = column_to_matrices(table.column("cam_i_from_cam_j"))
+    rows = table.select(["i", "j", "num_matches", "num_inliers", "inlier_ratio", "residual_m", "confidence",
+                         "accepted", "reason"]).to_pylist()
+    return [PairRegistration(r["i"], r["j"], p, r["num_matches"], r["num_inliers"], r["inlier_ratio"], r["residual_m"],
+                             r["confidence"], r["accepted"], r["reason"]) for r, p in zip(rows, poses)]
+
+
+class MatchStep(EstimatorStep):
+    name = "match"
+    upstream = "features"
+
+    def settings(self) -> Any:
+        return self.conf.match
+
+    def unit(self, sequence: str) -> Unit:
+        layout = self.ctx.layout
+        inputs = {"features": manifest_fingerprint(layout.features(self.label, sequence))}
+
+        def work(fp: str) -> UnitResult:
+            start = time.perf_counter()
+            features = read_manifest(layout.features(self.label, sequence), "features")
+            matches_path = layout.matches(self.label, "match", sequence)
+            rows, stats = match_sequence(features, matches_path, self.pass_, self.conf.match, seed=self.ctx.config.seed)
+            path = write_manifest("pairs", rows, layout.pairs(self.label, "match", sequence), self.meta(fp, start))
+            return UnitResult([matches_path, path], f"{stats['accepted']} of {stats['candidates']} pairs accepted")
+
+        return self.make_unit(sequence, inputs, work)
+
+
+class SyncStep(EstimatorStep):
+    name = "sync"
+    upstream = "match"
+
+    def settings(self) -> Any:
+        return {"sync": self.conf.sync, "registration": self.conf.match.registration}
+
+    def unit(self, sequence: str) -> Unit:
+        layout = self.ctx.layout
+        inputs = {"pairs": manifest_fingerprint(layout.pairs(self.label, "match", sequence)),
+                  "features": manifest_fingerprint(layout.features(self.label, sequence))}
+
+        def work(fp: str) -> UnitResult:
+            start = time.perf_counter()
+            frames = read_manifest(layout.frames(sequence), "frames")
+            store = _open_store(layout, self.label, sequence)
+            table = read_manifest(layout.pairs(self.label, "match", sequence), "pairs")
+            regs = _registrations(table)
+            cameras = np.stack([frames.column(c).to_numpy().astype(np.float64)
+                                for c in ("width", "height", "fx", "fy", "cx", "cy")], axis=1)
+            outcome = synchronize_sequence(store, frames.column("timestamp").to_numpy(), cameras, regs,
+                                           table.column("kind").to_pylist(), self.conf.match.registration,
+                                           self.conf.sync, seed=self.ctx.config.seed)
+            matches_path = layout.matches(self.label, "sync", sequence)
+            _, offsets = write_matches(matches_path, [r.matches for r in outcome.registrations])
+            pairs = pair_rows(outcome.registrations, sequence, outcome.kinds,
+                              "gart" if self.conf.sync.gart_schedule else "match", self.pass_, offsets)
+            pairs_path = write_manifest("pairs", pairs, layout.pairs(self.label, "sync", sequence), {"fingerprint": fp})
+            rows = pose_rows(sequence, frames.column("index").to_numpy(), frames.column("timestamp").to_numpy(),
+                             orthonormalize(outcome.world_from_cam), self.conf.features.backend, self.pass_,
+                             outcome.frame_confidence, outcome.pose_kind)
+            path = write_manifest("poses", rows, layout.sync_poses(self.label, sequence),
+                                  self.meta(fp, start, stats=outcome.stats))
+            st = outcome.stats
+            return UnitResult([matches_path, pairs_path, path],
+                              f"{st['num_frames'] - st['frames_interpolated']}/{st['num_frames']} frames registered, "
+                              f"{st['loops_accepted']} loops, {st['components']} component(s)")
+
+        return self.make_unit(sequence, inputs, work)
+
+
+class RefineStep(EstimatorStep):
+    name = "refine"
+    upstream = "sync"
+
+    def settings(self) -> Any:
+        return {"refine": self.conf.refine, "quality": self.conf.quality}
+
+    def unit(self, sequence: str) -> Unit:
+        layout = self.ctx.layout
+        inputs = {"sync": manifest_fingerprint(layout.sync_poses(self.label, sequence)),
+                  "pairs": manifest_fingerprint(layout.pairs(self.label, "sync", sequence))}
+
+        def work(fp: str) -> UnitResult:
+            start = time.perf_counter()
+            frames = read_manifest(layout.frames(sequence), "frames")
+            store = _open_store(layout, self.label, sequence)
+            synced = read_manifest(layout.sync_poses(self.label, sequence), "poses")
+            poses, _ = column_to_matrices(synced.column("world_from_cam"))
+            kinds = synced.column("pose_kind").to_pylist()
+            pairs = read_manifest(layout.pairs(self.label, "sync", sequence), "pairs")
+            pairs = pairs.filter(pairs.column("accepted"))
+            matches = read_matches(layout.matches(self.label, "sync", sequence), pairs.column("match_offset").to_numpy(),
+                                   pairs.column("match_count").to_numpy())
+            frame_pairs = np.stack([pairs.column("i").to_numpy(), pairs.column("j").to_numpy()], axis=1)
+            intrinsics = np.stack([frames.column(c).to_numpy() for c in ("fx", "fy", "cx", "cy")], axis=1)
+            registered = np.array([k != "interpolated" for k in kinds])
+            outcome = refine_sequence(store, frames.column("timestamp").to_numpy(), intrinsics, poses, registered,
+                                      frame_pairs.reshape(-1, 2), matches, self.conf.refine)
+            runtime = time.perf_counter() - start + sum(
+                float(read_metadata(p).get("runtime_s", 0.0)) for p in (
+                    layout.features(self.label, sequence), layout.pairs(self.label, "match", sequence),
+                    layout.sync_poses(self.label, sequence)))
+            rows = pose_rows(sequence, frames.column("index").to_numpy(), frames.column("timestamp").to_numpy(),
+                             orthonormalize(outcome.world_from_cam), self.conf.features.backend, self.pass_,
+                             synced.column("confidence").to_numpy(), kinds)
+            stats = json.loads(read_metadata(layout.sync_poses(self.label, sequence)).get("stats", "{}"))
+            quality = self.conf.quality.judge(stats)
+            quality_row = {"sequence": sequence, "method": self.conf.features.backend, "pass": self.pass_,
+                           **{k: stats.get(k) for k in QUALITY_FROM_SYNC}, "refinement": outcome.kept,
+                           "refinement_gain": outcome.gain, "runtime_s": runtime, **quality}
+            quality_path = write_manifest("quality", [quality_row], layout.quality(self.label, sequence), {"fingerprint": fp})
+            path = write_manifest("poses", rows, layout.poses(self.label, sequence),
+                                  {"fingerprint": fp, "runtime_s": f"{runtime:.3f}"})
+            flag = f"; likely failed: {quality['reason']}" if quality["likely_failed"] else ""
+            return UnitResult([quality_path, path], f"refinement {outcome.kept}{flag}")
+
+        return self.make_unit(sequence, inputs, work)
+
+
+QUALITY_FROM_SYNC = ("num_frames", "min_pairs", "share_with_min_pairs", "median_residual_m", "median_residual_deg",
+                     "loops_proposed", "loops_accepted", "loops_rejected", "pairs_dropped_by_sync", "components",
+                     "frames_interpolated")
+
+
+def estimator_steps(ctx: RunContext, pass_: int = 0) -> list[EstimatorStep]:
+    return [FeaturesStep(ctx, pass_), MatchStep(ctx, pass_), SyncStep(ctx, pass_), RefineStep(ctx, pass_)]
+
+
+def output_path(step: EstimatorStep, sequence: str) -> Path:
+    """The manifest a unit of ``step`` writes for ``sequence`` (for status and tests)."""
+    layout = step.ctx.layout
+    return {"features": layout.features(step.label, sequence), "match": layout.pairs(step.label, "match", sequence),
+            "sync": layout.sync_poses(step.label, sequence), "refine": layout.poses(step.label, sequence)}[step.name]

@@ -1,0 +1,44 @@
+"""Settings of the features stage."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class FeatureConfig:
+    """How keypoints are detected, described and lifted to 3D.
+
+    backend: ``rootsift`` (OpenCV SIFT, RootSIFT descriptors) or ``syncmatch`` (the library's learned
+    dense features, from ``checkpoint`` or a seeded random initialisation when it is None).
+    max_keypoints / min_keypoints: a frame keeps at most max lifted keypoints; rootsift lowers its
+    contrast threshold (halving from ``contrast_threshold``, at most ``threshold_steps`` times) until
+    at least min keypoints are lifted, so texture-poor frames still get a usable number.
+    max_depth_jump: relative depth spread in a 3x3 window above which a keypoint sits on a depth edge.
+    resolution: (height, width) the learned backbone runs at (None = the image size).
+    vocabulary_words: size of the per-sequence visual vocabulary of the retrieval descriptor.
+    """
+
+    backend: str = "rootsift"
+    max_keypoints: int = 1500
+    min_keypoints: int = 500
+    contrast_threshold: float = 0.04
+    threshold_steps: int = 4
+    edge_threshold: float = 10.0
+    min_depth_m: float = 0.1
+    max_depth_m: float = 10.0
+    max_depth_jump: float = 0.05
+    checkpoint: str | None = None
+    resolution: tuple[int, int] | None = (240, 320)
+    batch_size: int = 4
+    device: str = "auto"
+    vocabulary_words: int = 128
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("rootsift", "syncmatch"):
+            raise ValueError(f"features backend must be 'rootsift' or 'syncmatch', got {self.backend!r}")
+        if not 0 < self.min_keypoints <= self.max_keypoints:
+            raise ValueError(f"need 0 < min_keypoints <= max_keypoints, got {self.min_keypoints}, {self.max_keypoints}")
+        if self.resolution is not None:
+            self.resolution = tuple(int(v) for v in self.resolution)  # type: ignore[assignment]

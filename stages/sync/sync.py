@@ -1,0 +1,278 @@
+"""The sync stage for one sequence: robust global synchronization, pose-based loop closures, GART, again.
+
+1. Robust synchronization of the accepted pairs of the match stage (sparse solver, iterative
+   re-weighting and dropping of inconsistent pairs). Frames no pair registered are left out and later
+   posed by interpolation; several components are joined by weak bridge edges and reported.
+2. Loop candidates from the estimated cameras: frames far apart in time whose cameras stand close
+   together and look the same way (bounded per frame), registered from their features.
+3. GART (the paper's refinement step): every candidate pair is matched again with
+   D = D_cos + lambda * ||x_i - x_j|| on world coordinates from the current poses, registered, and the
+   graph synchronized again; one step per lambda of ``gart_schedule``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from stages.common import Trajectory, interpolate_trajectory
+from stages.common.feature_store import FeatureStore
+from stages.common.registration import PairRegistration, RegistrationConfig, register_pairs
+import syncmatch
+
+log = logging.getLogger("syncpose.sync")
+
+
+@dataclass
+class SyncStageConfig:
+    """Settings of the sync stage; ``gart_schedule`` lists lambda (per metre) per GART step, () disables."""
+
+    rotation_scale_deg: float = 2.0
+    translation_scale_m: float = 0.05
+    max_iterations: int = 10
+    drop_factor: float = 4.0
+    gart_schedule: tuple[float, ...] = (10.0,)
+    loop_per_frame: int = 2
+    loop_min_gap: int = 30
+    loop_max_distance_m: float = 0.75
+    loop_max_angle_deg: float = 35.0
+    loop_min_frames: int = 101  # pose-based loops only for sequences longer than this (shorter: all pairs)
+    min_overlap: float = 0.2  # GART and pose loops only match pairs the poses say overlap at least this much
+    bridge_weight: float = 1e-3
+    min_pairs: int = 2  # the k of the quality share "frames with >= k accepted pairs"
+
+    def __post_init__(self) -> None:
+        self.gart_schedule = tuple(float(v) for v in self.gart_schedule)
+
+    def robust(self) -> syncmatch.RobustSyncConfig:
+        return syncmatch.RobustSyncConfig(rotation_scale_deg=self.rotation_scale_deg, translation_scale_m=self.translation_scale_m,
+                                max_iterations=self.max_iterations, drop_factor=self.drop_factor)
+
+
+@dataclass
+class Graph:
+    """Accepted pairs: (i, j) [E x 2], cam_i_from_cam_j [E x 4 x 4], confidence [E]."""
+
+    pairs: np.ndarray
+    transforms: np.ndarray
+    confidence: np.ndarray
+
+    @classmethod
+    def from_registrations(cls, regs: list[PairRegistration]) -> Graph:
+        good = [r for r in regs if r.accepted and r.confidence > 0]
+        return cls(np.array([[r.i, r.j] for r in good], dtype=np.int64).reshape(-1, 2),
+                   np.array([r.cam_i_from_cam_j for r in good], dtype=np.float64).reshape(-1, 4, 4),
+                   np.array([r.confidence for r in good], dtype=np.float64))
+
+
+@dataclass
+class Solution:
+    """Poses of every frame (NaN where no pose) with what made them; ``dropped`` [E] edges of the graph."""
+
+    world_from_cam: np.ndarray
+    registered: np.ndarray  # [N] bool: part of a synchronized component
+    bridged: np.ndarray  # [N] bool: in a component joined to the largest by a bridge edge
+    dropped: np.ndarray
+    rotation_residual_deg: np.ndarray
+    translation_residual_m: np.ndarray
+    components: int
+
+
+def solve(num_frames: int, graph: Graph, config: SyncStageConfig) -> Solution:
+    """Synchronize the frames that have at least one edge; components bridged, isolated frames left out."""
+    nodes = np.unique(graph.pairs.reshape(-1)) if len(graph.pairs) else np.zeros(0, np.int64)
+    poses = np.full((num_frames, 4, 4), np.nan)
+    registered = np.zeros(num_frames, bool)
+    bridged = np.zeros(num_frames, bool)
+    if len(nodes) < 2:
+        return Solution(poses, registered, bridged, np.zeros(len(graph.pairs), bool),
+                        np.zeros(len(graph.pairs)), np.zeros(len(graph.pairs)), 0)
+    local = np.full(num_frames, -1, np.int64)
+    local[nodes] = np.arange(len(nodes))
+    pairs = torch.from_numpy(local[graph.pairs])
+    transforms = torch.from_numpy(graph.transforms)
+    conf = torch.from_numpy(graph.confidence)
+    labels = syncmatch.connected_components(len(nodes), pairs).numpy()
+    components = int(labels.max()) + 1
+    num_edges = len(pairs)
+    if components > 1:
+        sizes = np.bincount(labels)
+        bridged[nodes[labels != int(np.argmax(sizes))]] = True
+        pairs, transforms, conf, bridges = syncmatch.bridge_components(len(nodes), pairs, transforms, conf, config.bridge_weight)
+        log.info("%d components joined by %d weak bridge edges", components, len(bridges))
+    result = syncmatch.robust_synchronize(len(nodes), pairs, transforms, conf, config.robust())
+    poses[nodes] = result.world_from_cam.numpy()
+    registered[nodes] = True
+    return Solution(poses, registered, bridged, result.dropped[:num_edges].numpy(),
+                    result.rotation_residual_deg[:num_edges].numpy(), result.translation_residual_m[:num_edges].numpy(),
+                    components)
+
+
+def pose_loop_candidates(world_from_cam: np.ndarray, registered: np.ndarray, known: set[tuple[int, int]],
+                         config: SyncStageConfig) -> np.ndarray:
+    """Frames far apart in time whose cameras are close and look alike; at most ``loop_per_frame`` each.
+
+    -> [P x 2] int64 (i < j), none of them in ``known``
+    """
+    from scipy.spatial import cKDTree
+
+    idx = np.flatnonzero(registered)
+    if len(idx) < 2 or config.loop_per_frame <= 0:
+        return np.zeros((0, 2), np.int64)
+    centres = world_from_cam[idx, :3, 3]
+    axes = world_from_cam[idx, :3, 2]
+    tree = cKDTree(centres)
+    cos_limit = np.cos(np.radians(config.loop_max_angle_deg))
+    found: list[tuple[int, int]] = []
+    for a, near in enumerate(tree.query_ball_point(centres, r=config.loop_max_distance_m)):
+        i = int(idx[a])
+        options = []
+        for b in near:
+            j = int(idx[b])
+            if abs(i - j) < config.loop_min_gap or (min(i, j), max(i, j)) in known:
+                continue
+            cos = float(axes[a] @ axes[b])
+            if cos >= cos_limit:
+                options.append((float(np.linalg.norm(centres[a] - centres[b])) + (1 - cos), j))
+        for _, j in sorted(options)[: config.loop_per_frame]:
+            found.append((min(i, j), max(i, j)))
+    if not found:
+        return np.zeros((0, 2), np.int64)
+    return np.unique(np.array(found, dtype=np.int64), axis=0)
+
+
+def predicted_overlap(store: FeatureStore, world_from_cam: np.ndarray, cameras: np.ndarray, pairs: np.ndarray,
+                      samples: int = 64) -> np.ndarray:
+    """Share of frame j's keypoints that the poses put in front of camera i and inside its image, and
+    the reverse; the smaller of the two per pair. A pair that cannot overlap is not worth matching.
+
+    world_from_cam: [N x 4 x 4], cameras: [N x 6] (width, height, fx, fy, cx, cy), pairs: [P x 2] -> [P]
+    """
+    out = np.zeros(len(pairs))
+    if len(pairs) == 0:
+        return out
+    picks = {}
+    for f in np.unique(pairs):
+        pts = store.frame_points(int(f)).astype(np.float64)
+        step = max(1, len(pts) // samples)
+        picks[int(f)] = pts[::step][:samples]
+    cam_from_world = np.linalg.inv(world_from_cam)
+    for p, (i, j) in enumerate(pairs.tolist()):
+        shares = []
+        for a, b in ((i, j), (j, i)):
+            pts = picks[b]
+            if len(pts) == 0:
+                shares.append(0.0)
+                continue
+            rel = cam_from_world[a] @ world_from_cam[b]
+            x = pts @ rel[:3, :3].T + rel[:3, 3]
+            w, h, fx, fy, cx, cy = cameras[a]
+            z = np.where(x[:, 2] > 1e-3, x[:, 2], np.nan)
+            u, v = fx * x[:, 0] / z + cx, fy * x[:, 1] / z + cy
+            inside = (x[:, 2] > 1e-3) & (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
+            shares.append(float(inside.mean()))
+        out[p] = min(shares)
+    return out
+
+
+@dataclass
+class SyncOutcome:
+    world_from_cam: np.ndarray  # [N x 4 x 4] every frame
+    pose_kind: list[str]  # [N] registered / interpolated / bridged
+    frame_confidence: np.ndarray  # [N]
+    registrations: list[PairRegistration]  # the final (GART) registrations
+    kinds: list[str]
+    stats: dict
+
+
+def synchronize_sequence(store: FeatureStore, timestamps: np.ndarray, cameras: np.ndarray, regs: list[PairRegistration],
+                         kinds: list[str], registration: RegistrationConfig, config: SyncStageConfig, seed: int = 0
+                         ) -> SyncOutcome:
+    """Robust sync -> pose-based loops -> GART steps -> poses for every frame (see module docstring).
+
+    cameras: [N x 6] (width, height, fx, fy, cx, cy) per frame.
+    """
+    n = store.num_frames
+    solution = solve(n, Graph.from_registrations(regs), config)
+    loops_proposed = loops_accepted = 0
+    candidates = {(r.i, r.j): k for r, k in zip(regs, kinds)}
+    if n >= config.loop_min_frames and solution.registered.sum() >= 2:
+        loops = pose_loop_candidates(solution.world_from_cam, solution.registered, set(candidates), config)
+        if len(loops):
+            loops = loops[predicted_overlap(store, solution.world_from_cam, cameras, loops) >= config.min_overlap]
+        if len(loops):
+            new = register_pairs(store, loops, registration, seed=seed + 7)
+            loops_proposed, loops_accepted = len(new), sum(r.accepted for r in new)
+            regs = regs + new
+            kinds = kinds + ["loop"] * len(new)
+            solution = solve(n, Graph.from_registrations(regs), config)
+    items = list(zip(regs, kinds))
+    for step, lam in enumerate(config.gart_schedule):
+        usable = [k for k, (r, _) in enumerate(items)
+                  if solution.registered[r.i] and solution.registered[r.j] and store.counts[r.i] and store.counts[r.j]]
+        if usable:  # pairs the poses say cannot overlap would only waste time (accepted ones are kept)
+            pairs = np.array([[items[k][0].i, items[k][0].j] for k in usable], dtype=np.int64)
+            overlap = predicted_overlap(store, solution.world_from_cam, cameras, pairs)
+            usable = [k for k, o in zip(usable, overlap) if o >= config.min_overlap]
+        if not usable:
+            break
+        pairs = np.array([[items[k][0].i, items[k][0].j] for k in usable], dtype=np.int64)
+        again = register_pairs(store, pairs, registration, solution.world_from_cam, lam, seed=seed + 100 + step)
+        for k, fresh in zip(usable, again):
+            old, kind = items[k]
+            if fresh.accepted or not old.accepted:  # a pair GART cannot register keeps its earlier result
+                items[k] = (fresh, kind)
+        solution = solve(n, Graph.from_registrations([r for r, _ in items]), config)
+    regs = [r for r, _ in items]
+    kinds = [k for _, k in items]
+    graph = Graph.from_registrations(regs)
+    poses, kind = fill_unregistered(solution, timestamps)
+    degree = np.zeros(n)
+    count = np.zeros(n, np.int64)
+    keep = ~solution.dropped if len(solution.dropped) == len(graph.pairs) else np.ones(len(graph.pairs), bool)
+    for (i, j), c in zip(graph.pairs[keep], graph.confidence[keep]):
+        degree[i] += c
+        degree[j] += c
+        count[i] += 1
+        count[j] += 1
+    confidence = np.where(np.array(kind) == "interpolated", 0.0, np.minimum(1.0, degree))
+    rot = solution.rotation_residual_deg[keep] if keep.any() else np.zeros(0)
+    trans = solution.translation_residual_m[keep] if keep.any() else np.zeros(0)
+    loop_kinds = {"loop", "retrieval"}
+    min_pairs = max(1, min(config.min_pairs, n - 1))  # a 2-frame sequence has one pair per frame at most
+    stats = {
+        "num_frames": n,
+        "min_pairs": min_pairs,
+        "share_with_min_pairs": float((count >= min_pairs).mean()) if n else 0.0,
+        "median_residual_m": float(np.median(trans)) if len(trans) else None,
+        "median_residual_deg": float(np.median(rot)) if len(rot) else None,
+        "loops_proposed": loops_proposed + sum(k == "retrieval" for k in kinds),
+        "loops_accepted": sum(r.accepted and k in loop_kinds for r, k in zip(regs, kinds)),
+        "loops_rejected": sum((not r.accepted) and k in loop_kinds for r, k in zip(regs, kinds)),
+        "pairs_dropped_by_sync": int(solution.dropped.sum()),
+        "components": int(solution.components),
+        "frames_interpolated": int(sum(k == "interpolated" for k in kind)),
+    }
+    return SyncOutcome(poses, kind, confidence, regs, kinds, stats)
+
+
+def fill_unregistered(solution: Solution, timestamps: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """Every frame gets a pose: unregistered frames are interpolated in time between registered ones
+    (held past the ends); with nothing registered, every frame sits at the identity (and is counted)."""
+    n = len(timestamps)
+    reg = solution.registered
+    poses = solution.world_from_cam.copy()
+    kind = ["bridged" if b else "registered" for b in solution.bridged]
+    if reg.sum() == 0:
+        return np.repeat(np.eye(4)[None], n, axis=0), ["interpolated"] * n
+    missing = np.flatnonzero(~reg)
+    if len(missing):
+        traj = Trajectory(np.asarray(timestamps, dtype=np.float64)[reg], poses[reg])
+        filled, _ = interpolate_trajectory(traj, np.asarray(timestamps, dtype=np.float64)[missing], hold_ends=True)
+        poses[missing] = filled
+        for m in missing:
+            kind[m] = "interpolated"
+    return poses, kind

@@ -1,0 +1,87 @@
+"""Features: RootSIFT keypoints lifted with the depth map land on the scene; stores round-trip and refuse
+truncation; the adaptive threshold keeps texture-poor frames usable; undistortion inverts OpenCV's model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from manifests import column_to_matrices
+from stages.common import InputError
+from stages.common.feature_store import FeatureStore
+from stages.common.rgbd import Camera, load_depth, sample_depth
+from stages.features import FeatureConfig, detect_lifted, extract_sequence, rootsift
+
+
+def _store(rows: list[dict]) -> FeatureStore:
+    return FeatureStore.open(Path(rows[0]["store"]), np.array([r["offset"] for r in rows]),
+                             np.array([r["num_keypoints"] for r in rows]))
+
+
+def test_lifted_keypoints_reproject_between_frames(easy_frames, tmp_path: Path) -> None:
+    rows = extract_sequence(easy_frames.slice(0, 4), tmp_path / "store", FeatureConfig(min_keypoints=300))
+    store = _store(rows)
+    assert all(r["num_keypoints"] >= 300 for r in rows)
+    gt, _ = column_to_matrices(easy_frames.column("gt_world_from_cam"))
+    cam = Camera.from_row(easy_frames.slice(0, 1).to_pylist()[0])
+    # Points of frame 0 moved into frame 3 by the true poses land where frame 3's depth says (same surface).
+    pts = store.frame_points(0).astype(np.float64)
+    rel = np.linalg.inv(gt[3]) @ gt[0]
+    moved = pts @ rel[:3, :3].T + rel[:3, 3]
+    uv = np.stack([cam.fx * moved[:, 0] / moved[:, 2] + cam.cx, cam.fy * moved[:, 1] / moved[:, 2] + cam.cy], 1)
+    inside = (uv[:, 0] > 2) & (uv[:, 1] > 2) & (uv[:, 0] < cam.width - 3) & (uv[:, 1] < cam.height - 3)
+    z = sample_depth(load_depth(easy_frames.slice(3, 1).to_pylist()[0]), uv[inside])
+    ok = z > 0
+    err = np.abs(z[ok] - moved[inside][ok, 2])
+    assert ok.sum() > 200 and np.median(err) < 0.02
+    d = store.frame_descriptors(0).astype(np.float32)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=2e-3)
+    assert store.global_descriptors.shape[0] == 4
+
+
+def test_adaptive_threshold_finds_keypoints_on_a_texture_poor_image() -> None:
+    rng = np.random.default_rng(0)
+    grey = np.full((240, 320), 128, np.uint8)
+    grey = cv2.GaussianBlur((grey + rng.normal(0, 4, grey.shape)).clip(0, 255).astype(np.uint8), (0, 0), 2)
+    depth = np.full((240, 320), 2.0, np.float32)
+    cam = Camera(320, 240, 260.0, 260.0, 159.5, 119.5)
+    fixed = FeatureConfig(min_keypoints=200, threshold_steps=0)
+    adaptive = FeatureConfig(min_keypoints=200, threshold_steps=4)
+    n_fixed = len(detect_lifted(grey, depth, cam, fixed)[0])
+    kp, pts, desc, _, thr = detect_lifted(grey, depth, cam, adaptive)
+    assert len(kp) > n_fixed and thr < adaptive.contrast_threshold
+    np.testing.assert_allclose(pts[:, 2], 2.0, atol=1e-6)
+
+
+def test_rootsift_is_unit_norm() -> None:
+    d = np.abs(np.random.default_rng(1).normal(size=(10, 128))).astype(np.float32)
+    np.testing.assert_allclose(np.linalg.norm(rootsift(d), axis=1), 1.0, atol=1e-5)
+
+
+def test_undistortion_inverts_the_plumb_bob_model() -> None:
+    cam = Camera(640, 480, 517.3, 516.5, 318.6, 255.3, (0.262383, -0.953104, -0.005358, 0.002628, 1.163314))
+    ideal = np.array([[100.0, 80.0], [320.0, 240.0], [600.0, 400.0]])
+    rays = np.concatenate([(ideal - [cam.cx, cam.cy]) / [cam.fx, cam.fy], np.ones((3, 1))], axis=1)
+    distorted, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), cam.matrix, np.array(cam.distortion))
+    np.testing.assert_allclose(cam.undistort_pixels(distorted.reshape(-1, 2)), ideal, atol=0.05)
+
+
+def test_a_truncated_store_is_refused(easy_frames, tmp_path: Path) -> None:
+    rows = extract_sequence(easy_frames.slice(0, 2), tmp_path / "store", FeatureConfig())
+    path = tmp_path / "store" / "descriptors.f16"
+    path.write_bytes(path.read_bytes()[:-10])
+    with pytest.raises(InputError, match="truncated or corrupt"):
+        _store(rows)
+
+
+def test_a_frame_without_valid_depth_gets_no_keypoints(easy_frames, tmp_path: Path) -> None:
+    row = easy_frames.slice(0, 1).to_pylist()[0]
+    empty = tmp_path / "zero_depth.png"
+    cv2.imwrite(str(empty), np.zeros((240, 320), np.uint16))
+    table = easy_frames.slice(0, 1).set_column(easy_frames.schema.get_field_index("depth_path"), "depth_path",
+                                                [[str(empty)]])
+    out = extract_sequence(table, tmp_path / "store", FeatureConfig())
+    assert out[0]["num_keypoints"] == 0 and out[0]["num_detected"] > 0 and row["index"] == 0

@@ -1,0 +1,65 @@
+"""The sync stage's graph handling: isolated frames interpolated, components bridged, loops proposed from poses."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from stages.sync import Graph, SyncStageConfig, fill_unregistered, pose_loop_candidates, solve
+from syncmatch import relative_transforms
+from syncmatch.geometry import random_walk_poses
+
+
+def _graph(poses: np.ndarray, pairs: list[tuple[int, int]]) -> Graph:
+    p = np.array(pairs, dtype=np.int64)
+    rel = relative_transforms(torch.from_numpy(poses), torch.from_numpy(p)).numpy()
+    return Graph(p, rel, np.ones(len(p)))
+
+
+def _aligned_error(est: np.ndarray, ref: np.ndarray, frames: list[int]) -> float:
+    anchor = frames[0]
+    est = np.linalg.inv(est[anchor]) @ est[frames]
+    ref = np.linalg.inv(ref[anchor]) @ ref[frames]
+    return float(np.abs(est - ref).max())
+
+
+def test_an_unregistered_frame_is_interpolated_between_its_neighbours() -> None:
+    truth = random_walk_poses(10, torch.Generator().manual_seed(0)).numpy()
+    pairs = [(i, i + 1) for i in range(9) if 5 not in (i, i + 1)] + [(4, 6)]
+    solution = solve(10, _graph(truth, pairs), SyncStageConfig())
+    assert not solution.registered[5] and solution.registered.sum() == 9
+    poses, kinds = fill_unregistered(solution, np.arange(10, dtype=float))
+    assert kinds[5] == "interpolated" and kinds.count("registered") == 9
+    assert np.isfinite(poses).all()
+    ref = np.linalg.inv(poses[0])
+    mid = ref @ poses[5]
+    expected = 0.5 * ((ref @ poses[4])[:3, 3] + (ref @ poses[6])[:3, 3])
+    np.testing.assert_allclose(mid[:3, 3], expected, atol=1e-9)
+    assert _aligned_error(poses, truth, [0, 1, 2, 3, 4, 6, 7, 8, 9]) < 1e-6
+
+
+def test_two_components_are_bridged_and_each_keeps_its_shape() -> None:
+    truth = random_walk_poses(12, torch.Generator().manual_seed(1)).numpy()
+    pairs = [(i, i + 1) for i in range(5)] + [(i, i + 1) for i in range(6, 11)]
+    solution = solve(12, _graph(truth, pairs), SyncStageConfig())
+    assert solution.components == 2 and solution.registered.all()
+    assert solution.bridged[6:].all() != solution.bridged[:6].all()
+    assert _aligned_error(solution.world_from_cam, truth, list(range(6))) < 1e-6
+    assert _aligned_error(solution.world_from_cam, truth, list(range(6, 12))) < 1e-6
+
+
+def test_nothing_registered_gives_identity_poses_all_interpolated() -> None:
+    solution = solve(4, Graph(np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros(0)), SyncStageConfig())
+    poses, kinds = fill_unregistered(solution, np.arange(4, dtype=float))
+    assert kinds == ["interpolated"] * 4 and np.allclose(poses, np.eye(4))
+
+
+def test_pose_loops_pair_revisits_far_apart_in_time() -> None:
+    n = 100
+    angle = np.linspace(0, 4 * np.pi, n, endpoint=False)  # two laps of a circle
+    poses = np.repeat(np.eye(4)[None], n, axis=0)
+    poses[:, 0, 3], poses[:, 1, 3] = 2 * np.cos(angle), 2 * np.sin(angle)
+    conf = SyncStageConfig(loop_min_gap=30, loop_per_frame=1, loop_max_distance_m=0.2)
+    loops = pose_loop_candidates(poses, np.ones(n, bool), set(), conf)
+    assert len(loops) > 0 and set((loops[:, 1] - loops[:, 0]).tolist()) == {50}
+    assert len(pose_loop_candidates(poses, np.ones(n, bool), {tuple(p) for p in loops.tolist()}, conf)) == 0

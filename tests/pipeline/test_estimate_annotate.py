@@ -1,0 +1,157 @@
+"""`annotate` with the estimator stages on small rendered sequences: every frame posed and scored; bad
+sequences get a clear outcome of their own; SIGKILL in any estimator stage, then rerun, equals a clean run."""
+
+from __future__ import annotations
+
+import shutil
+import signal
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from manifests import column_to_matrices, read_manifest
+from stages.synth import family_config, write_sequence
+
+from .helpers import cli, cli_subprocess, manifest_tables
+
+LABEL = "rootsift-pass0"
+
+
+def _truncate_lists(folder: Path, keep: int) -> None:
+    for name in ("rgb.txt", "depth.txt", "associated.txt"):
+        lines = (folder / name).read_text().splitlines()
+        body = [line for line in lines if line and not line.startswith("#")]
+        (folder / name).write_text("\n".join([line for line in lines if line.startswith("#")] + body[:keep]) + "\n")
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """easy (14 frames) + the bad cases: no valid depth, identical frames, 1 frame, 2 frames."""
+    root = tmp_path_factory.mktemp("estimate") / "data"
+    easy = write_sequence(root / "easy", family_config("easy", num_frames=14, width=320, height=240), 21)
+    no_depth = _copy(easy, root / "no_depth")
+    for png in (no_depth / "depth").glob("*.png"):
+        import cv2
+
+        cv2.imwrite(str(png), np.zeros((240, 320), np.uint16))
+    identical = _copy(easy, root / "identical")
+    rgb, depth = sorted((identical / "rgb").glob("*.png")), sorted((identical / "depth").glob("*.png"))
+    for path in rgb[1:]:
+        shutil.copyfile(rgb[0], path)
+    for path in depth[1:]:
+        shutil.copyfile(depth[0], path)
+    _truncate_lists(_copy(easy, root / "one_frame"), 1)
+    _truncate_lists(_copy(easy, root / "two_frames"), 2)
+    (root / "dataset_list_training.txt").write_text("easy\nno_depth\nidentical\none_frame\ntwo_frames\n")
+    return root
+
+
+@pytest.fixture(scope="module")
+def annotated(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    run = tmp_path_factory.mktemp("estimate_run") / "run"
+    code, out = cli("annotate", "--dataset", "folder", "--root", dataset, "--run-dir", run, "--formats", "tum,colmap")
+    assert code == 0, out
+    return run, out
+
+
+def _quality(run: Path, sequence: str) -> dict:
+    return read_manifest(run / "manifests" / "quality" / LABEL / f"{sequence}.parquet", "quality").to_pylist()[0]
+
+
+def test_every_frame_is_posed_and_the_easy_sequence_succeeds(annotated: tuple[Path, str]) -> None:
+    run, out = annotated
+    for sequence, n in (("easy", 14), ("no_depth", 14), ("identical", 14), ("one_frame", 1), ("two_frames", 2)):
+        poses = read_manifest(run / "manifests" / "poses" / LABEL / f"{sequence}.parquet", "poses")
+        assert poses.num_rows == n and poses.column("frame_index").to_pylist() == list(range(n))
+        mats, valid = column_to_matrices(poses.column("world_from_cam"))
+        assert valid.all() and np.isfinite(mats).all()
+        assert (run / "exports" / LABEL / "tum" / f"{sequence}.txt").exists()
+        assert (run / "exports" / LABEL / "tum" / f"{sequence}_runtime.txt").exists()
+    report = {r["sequence"]: r for r in read_manifest(run / "reports" / f"{LABEL}.parquet", "evaluations").to_pylist()}
+    assert report["easy"]["success"] and report["easy"]["ate_se3_cm"] < 2.0, report["easy"]
+    assert not _quality(run, "easy")["likely_failed"]
+    assert "quality rootsift-pass0 easy: looks ok" in out
+
+
+def test_bad_sequences_get_a_clear_outcome_of_their_own(annotated: tuple[Path, str]) -> None:
+    run, _ = annotated
+    no_depth = _quality(run, "no_depth")
+    assert no_depth["likely_failed"] and no_depth["frames_interpolated"] == 14, no_depth
+    poses = read_manifest(run / "manifests" / "poses" / LABEL / "no_depth.parquet", "poses")
+    assert set(poses.column("pose_kind").to_pylist()) == {"interpolated"}
+    assert max(poses.column("confidence").to_pylist()) == 0.0
+    identical = read_manifest(run / "manifests" / "poses" / LABEL / "identical.parquet", "poses")
+    mats, _ = column_to_matrices(identical.column("world_from_cam"))
+    assert np.abs(mats - mats[:1]).max() < 0.01  # a camera that never moved
+    assert not _quality(run, "one_frame")["likely_failed"]
+    assert not _quality(run, "two_frames")["likely_failed"]
+
+
+def test_a_corrupt_features_file_fails_only_its_sequence(annotated: tuple[Path, str], tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    shutil.copytree(annotated[0], run)
+    store = run / "artifacts" / "features" / LABEL / "easy"
+    # The copied manifests name the original store folder: point them at the copy by re-running features
+    # for the copy is what a user would do; here we corrupt the store the manifest names.
+    features = read_manifest(run / "manifests" / "features" / LABEL / "easy.parquet", "features")
+    target = Path(features.column("store")[0].as_py())
+    backup = target.with_name("backup")
+    shutil.copytree(target, backup)
+    try:
+        (target / "descriptors.f16").write_bytes(b"\0" * 10)
+        code, out = cli("match", "--run-dir", run, "--force")
+        assert code == 1, out
+        assert "descriptors.f16: feature file is 10 bytes" in out and "match/rootsift-pass0/easy" in out
+        assert "match: 4 written, 0 skipped, 1 failed" in out
+    finally:
+        shutil.rmtree(target)
+        shutil.move(backup, target)
+    assert store.exists()
+
+
+def _comparable(tables: dict[str, pa.Table]) -> dict[str, pa.Table]:
+    """Drop what legitimately differs between two runs: run times and the absolute store folder."""
+    out = {}
+    for name, table in tables.items():
+        drop = [c for c in ("runtime_s", "store", "trajectory") if c in table.column_names]
+        out[name] = table.drop_columns(drop)
+    return out
+
+
+def _annotate_args(dataset: Path, run: Path) -> tuple:
+    return ("annotate", "--dataset", "folder", "--root", dataset, "--run-dir", run, "--formats", "tum,colmap")
+
+
+@pytest.fixture(scope="module")
+def subprocess_reference(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, pa.Table]:
+    """An uninterrupted run in a process of its own, like the killed ones (same thread settings, so the
+    same floating-point results to the last bit)."""
+    run = tmp_path_factory.mktemp("estimate_reference") / "run"
+    result = cli_subprocess(*_annotate_args(dataset, run), timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    return _comparable(manifest_tables(run))
+
+
+# Units count across stages: ingest 1-5, features 6-10, match 11-15, sync 16-20, refine 21-25.
+@pytest.mark.parametrize("fault", ["before-work@6", "after-work@14", "after-record@18", "before-work@22"])
+def test_kill_in_an_estimator_stage_then_rerun_equals_a_clean_run(subprocess_reference: dict[str, pa.Table],
+                                                                   dataset: Path, tmp_path: Path, fault: str) -> None:
+    reference = subprocess_reference
+    run = tmp_path / "run"
+    args = _annotate_args(dataset, run)
+    killed = cli_subprocess(*args, env={"SYNCPOSE_FAULT": fault}, timeout=600)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    resumed = cli_subprocess(*args, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    got = _comparable(manifest_tables(run))
+    assert sorted(got) == sorted(reference)
+    for name, table in reference.items():
+        assert got[name].equals(table), name
+    assert not list(run.rglob(".*.tmp"))
