@@ -4,11 +4,16 @@ Every file is written to a temporary name in its target folder, flushed to disk,
 target with ``os.replace``: a reader sees the old file or the new one, never half of one. Every read
 checks the manifest kind, the schema version stored in the file metadata and the column types, and
 raises :class:`ManifestError` naming the file and the problem instead of returning a misread table.
+
+A write that fails because of where the file is stored (the disk is full, the quota is exceeded, the
+file system is read-only, the folder is not writable) raises :class:`StorageError` naming the file; the
+temporary file is removed and the previous file is left as it was.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import tempfile
@@ -34,6 +39,74 @@ class ManifestError(Exception):
         super().__init__(f"{self.path}: {problem}")
 
 
+#: errno of a failed write -> what it means, and what to do about it.
+STORAGE_ERRNOS: dict[int, tuple[str, str]] = {
+    errno.ENOSPC: ("the disk is full", "free some space, then run the command again"),
+    errno.EDQUOT: ("the disk quota is exceeded", "free some space, then run the command again"),
+    errno.EROFS: ("the file system is read-only", "make it writable or choose another folder"),
+    errno.EACCES: ("permission denied", "make the folder writable or choose another folder"),
+    errno.EPERM: ("operation not permitted", "make the folder writable or choose another folder"),
+    errno.EIO: ("input/output error", "check the disk (or the network mount), then run the command again"),
+}
+
+
+class StorageError(ManifestError, OSError):
+    """A file could not be written because of where it is stored: the disk is full, the quota is
+    exceeded, the file system is read-only or the folder is not writable.
+
+    Unlike a bad input it is nobody's sequence's fault and every later write would fail the same way, so
+    the pipeline stops the command on it (exit 2) instead of recording failed units. It is a
+    :class:`ManifestError` (reported as ``"<path>: <problem>"`` like every output problem) and an
+    :class:`OSError` whose ``errno`` is the original one.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], problem: str, errno_: int | None = None) -> None:
+        ManifestError.__init__(self, path, problem)
+        self.errno = errno_
+        self.filename = str(self.path)
+
+    def __str__(self) -> str:
+        return f"{self.path}: {self.problem}"
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return type(self), (self.path, self.problem, self.errno)
+
+
+def storage_error(path: str | os.PathLike[str], exc: BaseException, doing: str = "write") -> StorageError | None:
+    """``exc`` as a StorageError naming ``path`` when a storage fault caused it (see STORAGE_ERRNOS), else None.
+
+    ``doing`` completes "cannot ...", e.g. "write" or "create the folder".
+    """
+    if isinstance(exc, StorageError):
+        return exc
+    if not isinstance(exc, OSError) or exc.errno not in STORAGE_ERRNOS:
+        return None
+    what, advice = STORAGE_ERRNOS[exc.errno]
+    return StorageError(path, f"cannot {doing}: {what} ({exc.strerror or exc}); {advice}", exc.errno)
+
+
+def make_folder(folder: str | os.PathLike[str], for_path: str | os.PathLike[str] | None = None) -> Path:
+    """``mkdir -p folder`` with errors that say what is wrong; returns the folder.
+
+    Raises:
+        ManifestError: a file is in the way (``folder`` or one of its parents is not a folder).
+        StorageError: the folder cannot be created (disk full, read-only, not writable).
+    """
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError) as exc:
+        blocker = next((p for p in (folder, *folder.parents) if p.exists() and not p.is_dir()), folder)
+        what = f"cannot write {for_path} inside it" if for_path is not None else f"cannot create {folder}"
+        raise ManifestError(blocker, f"is a file, not a folder: {what}") from exc
+    except OSError as exc:
+        error = storage_error(folder, exc, "create the folder")
+        if error is None:
+            raise
+        raise error from exc
+    return folder
+
+
 def _fsync_dir(folder: Path) -> None:
     with contextlib.suppress(OSError):  # not every filesystem lets a folder be opened for fsync
         fd = os.open(folder, os.O_RDONLY)
@@ -55,24 +128,41 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[Bina
     """Open a temporary file beside ``path``; on clean exit fsync it and move it onto ``path``.
 
     On an exception the temporary file is removed and ``path`` is left as it was.
+
+    Raises:
+        StorageError: the file cannot be written where it is stored (disk full, read-only, ...); also
+            when the caller's own writes to the handle fail that way.
+        ManifestError: a folder is in the way of ``path``, or a file in the way of its folder.
     """
     if mode not in ("wb", "w"):
         raise ValueError("atomic_open writes only: mode must be 'wb' or 'w'")
     target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    make_folder(target.parent, target)
+    if target.is_dir():
+        raise ManifestError(target, "is a folder: cannot replace it with a file (move the folder away)")
+    tmp_name: str | None = None
     try:
-        os.fchmod(fd, _new_file_mode())  # mkstemp makes 0600 files; outputs are meant to be shared
-        with os.fdopen(fd, mode, **({"encoding": "utf-8"} if mode == "w" else {})) as handle:
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+        try:
+            os.fchmod(fd, _new_file_mode())  # mkstemp makes 0600 files; outputs are meant to be shared
+            handle = os.fdopen(fd, mode, **({"encoding": "utf-8"} if mode == "w" else {}))
+        except BaseException:
+            os.close(fd)
+            raise
+        with handle:
             yield handle  # type: ignore[misc]
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp_name, target)
         _fsync_dir(target.parent)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp_name)
-        raise
+    except BaseException as exc:
+        if tmp_name is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp_name)
+        error = storage_error(target, exc)
+        if error is None or error is exc:
+            raise
+        raise error from exc
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
@@ -162,6 +252,8 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
 def _open_parquet(path: Path) -> pq.ParquetFile:
     if not path.exists():
         raise ManifestError(path, "file does not exist")
+    if path.is_dir():
+        raise ManifestError(path, "is a folder, not a manifest file (was it replaced by hand?)")
     if path.stat().st_size == 0:
         raise ManifestError(path, "file is empty")
     try:

@@ -14,6 +14,7 @@ from typing import Annotated, Optional
 import typer
 
 from manifests import ManifestError, read_manifest
+from manifests.io import storage_error
 from stages.common import InputError
 from stages.export import ExportFormat
 from stages.ingest import DownloadConfig, DownloadError, download_eth3d
@@ -211,10 +212,15 @@ def _start(config: RunConfig, verbose: bool, command: str, dry_run: bool = False
     if dry_run:
         setup_logging(verbose)
     else:
-        layout.root.mkdir(parents=True, exist_ok=True)
-        setup_logging(verbose, layout.logs)
-        _hold_lock(layout.root)
-        removed = remove_stale_temporaries(layout.root)
+        try:
+            layout.root.mkdir(parents=True, exist_ok=True)
+            setup_logging(verbose, layout.logs)
+            _hold_lock(layout.root)
+            removed = remove_stale_temporaries(layout.root)
+        except OSError as exc:  # a read-only or full run directory: say so, change nothing
+            setup_logging(verbose)
+            problem = storage_error(exc.filename or layout.root, exc)
+            raise _fail(str(problem or f"{exc.filename or layout.root}: cannot use the run directory ({exc})")) from exc
         if removed:
             log.info("removed %d temporary files left by an interrupted run", removed)
     log.info("syncpose %s %s: dataset %s, root %s, run dir %s", __version__, command, config.dataset, config.root, layout.root)
@@ -225,12 +231,13 @@ def _warn_if_ingest_is_out_of_date(ctx: RunContext) -> None:
     """Export and evaluate read what ingest wrote: say so when the dataset changed since (they go on)."""
     try:
         units = IngestStep(ctx).plan()
+        ingested = ctx.ingested_sequences()
     except (InputError, ManifestError, OSError) as exc:
         log.warning("cannot check whether the ingested data is up to date: %s", exc)
         return
     store = StateStore(ctx.layout)
     stale = sorted(u.sequence for u in units if unit_state(store, u) == "stale")
-    gone = sorted(set(ctx.ingested_sequences()) - {u.sequence for u in units})
+    gone = sorted(set(ingested) - {u.sequence for u in units})
     if stale:
         log.warning("the data of %s changed since it was ingested; run `syncpose ingest` to refresh it", ", ".join(stale))
     if gone:

@@ -4,10 +4,17 @@ A stage plans its units of work (one per sequence, or per sequence and pass); ea
 fingerprint of what it depends on. A unit is skipped when its completion record is ``done`` with the same
 fingerprint and its outputs exist; otherwise it runs, its outputs are written atomically, and only then is
 its record written. A failing unit is recorded as failed with its error and the other units go on.
+
+A storage fault (:class:`manifests.io.StorageError`: disk full, read-only or unwritable run directory) is
+not a failure of one unit: every later write would fail the same way, and recording it would mean more
+writes (and, for ingest, dropping the sequence's previous frames). The stage stops at once, records
+nothing for the unit, and the error goes up to the command (exit 2). Units finished before stay done;
+the rerun after the fault is fixed picks up where it stopped and ends as an uninterrupted run would.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import logging
@@ -21,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from manifests import ManifestError
+from manifests.io import StorageError, storage_error
 from stages.common import InputError
 from stages.common.progress import track
 
@@ -30,6 +38,10 @@ from .layout import RunLayout, safe_name
 from .state import DONE, FAILED, StateStore, UnitRecord
 
 log = logging.getLogger("syncpose.pipeline")
+
+# Raw OSErrors a unit's own writes may raise that can only mean the storage is at fault (EACCES and EIO
+# may come from reading an input too: those stay failures of the unit).
+RAW_STORAGE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
 
 
 @dataclass
@@ -151,10 +163,24 @@ def run_stage(
     if dry_run:
         log.info("%s (dry run): %d to run, %d up to date", stage.name, len(todo), len(report.skipped))
         return report
-    for unit in track(todo, f"{stage.name}", total=len(todo)):
-        _run_unit(unit, store, report)
-    faults.checkpoint("before-finish")
-    stage.finish(report)
+    try:
+        for unit in track(todo, f"{stage.name}", total=len(todo)):
+            _run_unit(unit, store, report)
+        faults.checkpoint("before-finish")
+        stage.finish(report)
+    except OSError as exc:  # StorageError included
+        error = _storage_fault(exc, layout.root)
+        if error is None:
+            raise
+        log.error("%s stopped: %s", stage.name, error)
+        removed = remove_stale_temporaries(layout.root)  # a stage's own half-written files, space back
+        if removed:
+            log.info("removed %d temporary files of the interrupted writes", removed)
+        log.info("%s before it stopped; finished units are kept, the rest run when the command runs again",
+                 report.line())
+        if error is exc:
+            raise
+        raise error from exc
     log.info(report.line())
     return report
 
@@ -164,10 +190,14 @@ def _run_unit(unit: Unit, store: StateStore, report: StageReport) -> None:
     faults.checkpoint("before-work")
     try:
         result = unit.work()
+    except StorageError:  # the disk, not this unit: stop the stage (see the module docstring)
+        raise
     except (InputError, ManifestError) as exc:  # messages already say "<file>: <problem>"
         _record_failure(unit, store, report, str(exc), start)
         return
     except Exception as exc:  # one broken sequence must not stop the others; the error is recorded
+        if _storage_fault(exc, store.layout.root) is not None:
+            raise  # a full or read-only disk met by a stage's own raw write: the same stop
         log.exception("%s failed unexpectedly", unit.id)
         _record_failure(unit, store, report, f"{type(exc).__name__}: {exc}", start)
         return
@@ -179,11 +209,23 @@ def _run_unit(unit: Unit, store: StateStore, report: StageReport) -> None:
     log.info("%s: %s (%.1f s)", unit.id, result.summary or "done", seconds)
 
 
+def _storage_fault(exc: BaseException, where: Path) -> StorageError | None:
+    """``exc`` as a StorageError when it is one, or a raw OSError only storage causes (a write that did
+    not go through manifests.io, e.g. a stage's own binary arrays; named by its file, else ``where``)."""
+    if isinstance(exc, StorageError):
+        return exc
+    if isinstance(exc, OSError) and exc.errno in RAW_STORAGE_ERRNOS:
+        return storage_error(exc.filename or where, exc)
+    return None
+
+
 def _record_failure(unit: Unit, store: StateStore, report: StageReport, error: str, start: float) -> None:
     log.error("%s failed: %s", unit.id, error)
     if unit.on_failure is not None:
         try:
             unit.on_failure(error)
+        except StorageError:  # the failure cannot be recorded: stop, it is retried on the next run
+            raise
         except Exception:  # recording the failure must not hide the original error
             log.exception("%s: could not record the failure", unit.id)
     _write_record(unit, store, FAILED, start, error=error)

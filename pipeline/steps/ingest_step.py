@@ -76,23 +76,35 @@ class IngestStep(Stage):
         for ref in inside:
             log.info("Skipping %s: it holds this run directory (%s), not a sequence", ref.path, run_dir)
         refs = [r for r in refs if r not in inside]
-        units = [self._unit(ref) for ref in refs if ref.name not in failed_downloads]
+        units = []
+        for ref in refs:
+            if ref.name in failed_downloads:
+                continue
+            try:
+                units.append(self._unit(ref))
+            except OSError as exc:  # e.g. an image folder that cannot be listed: this sequence fails alone
+                units.append(self._unit(ref, planning_error=f"cannot read the sequence folder: {exc}"))
         # A sequence whose download failed may have no folder (or half of one): it gets a failing unit.
         for name, error in sorted(failed_downloads.items()):
             units.append(self._unit(SequenceRef(name=name, path=self.root / name, split="unknown"), error))
         self.planned_names = {u.sequence for u in units}
         return units
 
-    def _unit(self, ref: SequenceRef, download_error: str | None = None) -> Unit:
+    def _unit(self, ref: SequenceRef, download_error: str | None = None, planning_error: str | None = None) -> Unit:
         conf = self.ctx.config
         settings = {"dataset": conf.preset.reader_kind, "path": str(ref.path.resolve()), "split": ref.split,
                     "ingest": to_plain(conf.ingest), "download_error": download_error}
-        fp = fingerprint("ingest", settings, {"files": files_fingerprint(sequence_files(ref.path))})
+        if planning_error is not None:  # only then: fingerprints of readable sequences stay as they were
+            settings["planning_error"] = planning_error
+        files = "unreadable" if planning_error else files_fingerprint(sequence_files(ref.path))
+        fp = fingerprint("ingest", settings, {"files": files})
         layout = self.ctx.layout
 
         def work() -> UnitResult:
             if download_error is not None:
                 raise InputError(ref.path, f"download failed: {download_error}")
+            if planning_error is not None:
+                raise InputError(ref.path, planning_error)
             result = ingest_sequence(ref, conf.preset.reader_kind, conf.ingest)
             frames_path = write_manifest("frames", result.frames, layout.frames(ref.name), {"fingerprint": fp})
             row_path = write_manifest("sequences", [result.sequence], layout.sequence_row(ref.name), {"fingerprint": fp})

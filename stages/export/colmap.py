@@ -9,6 +9,7 @@ Image names are paths relative to the sequence's image root (the folder holding 
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 from pathlib import Path
@@ -16,10 +17,11 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from manifests import atomic_write_text
+from manifests import ManifestError, atomic_write_text
+from manifests.io import StorageError
 
 from .inputs import PosedFrames
-from .paths import atomic_dir, files_under, sequence_dir
+from .paths import atomic_dir, disk_is_full, files_under, sequence_dir
 
 logger = logging.getLogger("syncpose.export")
 
@@ -65,6 +67,29 @@ def build_reconstruction(posed: PosedFrames, root: Path) -> pycolmap.Reconstruct
     return rec
 
 
+def check_written_model(folder: Path, expected: pycolmap.Reconstruction, target: Path) -> None:
+    """Read the model just written to ``folder`` back: pycolmap reports no write errors, and a full disk
+    leaves it short or empty files (checked here on a full tmpfs). A few milliseconds per 1,000 images.
+
+    Raises:
+        StorageError: the model came out short and the disk is full (names ``target``).
+        ManifestError: the model came out short for another reason.
+    """
+    want = (expected.num_cameras(), expected.num_images())
+    try:
+        back = pycolmap.Reconstruction(str(folder))
+        got: tuple[int, int] | None = (back.num_cameras(), back.num_images())
+        why = f"{got[0]} camera(s) and {got[1]} image(s) instead of {want[0]} and {want[1]}"
+    except Exception as exc:  # pycolmap raises ValueError, IndexError, ... on cut-short files
+        got, why = None, f"unreadable ({type(exc).__name__}: {exc})"
+    if got == want:
+        return
+    if disk_is_full(folder):
+        raise StorageError(target, "cannot write: the disk is full (the COLMAP model came out short); "
+                           "free some space, then run the command again", errno.ENOSPC)
+    raise ManifestError(target, f"the COLMAP model pycolmap wrote reads back {why}")
+
+
 def write_colmap(posed: PosedFrames, out_dir: Path) -> list[Path]:
     """Write ``<out>/<seq>/sparse/0/*.bin``, the same model as text in ``<out>/<seq>/sparse_text/`` and
     ``<out>/<seq>/colmap_README.txt`` (which image folder the names are relative to). Returns the files."""
@@ -73,8 +98,10 @@ def write_colmap(posed: PosedFrames, out_dir: Path) -> list[Path]:
     rec = build_reconstruction(posed, root)
     with atomic_dir(seq_dir / "sparse" / "0") as tmp:
         rec.write_binary(str(tmp))
+        check_written_model(tmp, rec, seq_dir / "sparse" / "0")
     with atomic_dir(seq_dir / "sparse_text") as tmp:
         rec.write_text(str(tmp))
+        check_written_model(tmp, rec, seq_dir / "sparse_text")
     readme = atomic_write_text(
         seq_dir / "colmap_README.txt",
         f"COLMAP model of {posed.sequence}: {len(posed)} posed images, {rec.num_cameras()} PINHOLE camera(s), "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 from stages.common import InputError
@@ -53,8 +54,8 @@ def discover_sequences(dataset: str, root: Path, names: list[str] | None = None)
 
     Raises:
         ValueError: unknown ``dataset`` kind.
-        InputError: ``root`` is missing or not a folder, holds no subfolders, or a requested name is
-            not there (the message lists the available names).
+        InputError: ``root`` is missing, not a folder or unreadable, holds no subfolders, or a
+            requested name is not there (the message lists the available names).
     """
     if dataset not in DATASET_KINDS:
         raise ValueError(f"unknown dataset kind {dataset!r}; expected one of {DATASET_KINDS}")
@@ -63,14 +64,22 @@ def discover_sequences(dataset: str, root: Path, names: list[str] | None = None)
         raise InputError(root, "dataset folder does not exist")
     if not root.is_dir():
         raise InputError(root, "dataset path is not a folder")
-    if looks_like_sequence(root):
+    try:
+        os.listdir(root)  # an unreadable folder: say so here, not with a traceback from a later check
+        sequence_here = looks_like_sequence(root)
+    except OSError as exc:
+        raise InputError(root, f"cannot read the dataset folder: {exc.strerror or exc}") from exc
+    if sequence_here:
         listed = read_split_lists(root.parent) if root.parent != root else {}
         refs = [SequenceRef(root.name, root, _split_of(root, listed))]
     else:
         listed = read_split_lists(root)
-        folders = sorted(
-            p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".") and p.name not in IGNORED_FOLDERS
-        )
+        try:
+            folders = sorted(
+                p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".") and p.name not in IGNORED_FOLDERS
+            )
+        except OSError as exc:
+            raise InputError(root, f"cannot read the dataset folder: {exc.strerror or exc}") from exc
         if not folders:
             raise InputError(root, "no sequence folders found (expected one subfolder per sequence, or rgb.txt here)")
         refs = [SequenceRef(p.name, p, _split_of(p, listed)) for p in folders]

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from manifests import atomic_write_json, atomic_write_text
+from manifests.io import StorageError, storage_error
 from stages.common import InputError
 
 from .archives import ArchiveError, safe_extract, verify_zip
@@ -198,6 +199,9 @@ def _transfer_once(url: str, part: Path, conf: DownloadConfig, progress: Progres
                     if task is not None:
                         progress.update(task, advance=len(chunk))
         except (OSError, http.client.HTTPException) as exc:
+            full = storage_error(part, exc)
+            if full is not None:  # the disk, not the transfer: retrying cannot help; the part file is kept
+                raise full from exc
             raise _TransferError(f"{url}: transfer cut short after {start + received} bytes ({exc})") from exc
         finally:
             if task is not None:
@@ -264,7 +268,7 @@ def _check_extracted(staging: Path, name: str, archive: Path) -> None:
     try:
         entries = read_associations(staging / "associated.txt")
     except InputError as exc:
-        raise ArchiveError(archive, f"associated.txt in the archive is unreadable: {exc.problem}") from exc
+        raise ArchiveError(archive, f"associated.txt in the archive is refused: {exc.problem}") from exc
     missing = [p for e in entries for p in (e.rgb_path, e.depth_path) if not (staging / p).is_file()]
     if missing:
         raise ArchiveError(archive, f"archives lack {len(missing)} of the images associated.txt lists (e.g. {missing[0]})")
@@ -340,8 +344,13 @@ def _download_sequence(
     except (_TransferError, ArchiveError) as exc:
         logger.error("%s: %s", name, exc)
         return DownloadResult(name, False, None, str(exc))
-    except (OSError, zipfile.BadZipFile) as exc:  # disk full, permissions: this sequence fails, others go on
-        logger.error("%s: %s", name, exc)
+    except StorageError:  # a full or read-only disk stops the download: every other sequence would fail too
+        raise
+    except (OSError, zipfile.BadZipFile) as exc:
+        full = storage_error(root, exc) if isinstance(exc, OSError) else None
+        if full is not None:  # e.g. extracting onto a full disk (the staging folder is already removed)
+            raise full from exc
+        logger.error("%s: %s", name, exc)  # anything else: this sequence fails, the others go on
         return DownloadResult(name, False, None, f"{root}: {exc}")
     if not conf.keep_archives:
         for _, _, dest in archives:
@@ -412,6 +421,8 @@ def download_eth3d(root: Path, names: list[str] | None = None, conf: DownloadCon
     Raises:
         DownloadError: a list cannot be fetched (the message names the URL and how to go on), or a
             requested name is in no official list.
+        StorageError: the disk is full or not writable (downloads stop; partial archives are kept and
+            resumed by the next call).
     """
     conf = conf or DownloadConfig()
     root = Path(root)

@@ -1,11 +1,13 @@
 """Parsers for the text files of a TUM / ETH3D sequence: image lists, associations, calibration.
 
-Every problem raises :class:`InputError` naming the file and, where it applies, the line.
+Every problem raises :class:`InputError` naming the file and, where it applies, the line. Image paths in
+the lists are relative to the list's folder (the sequence folder) and must stay inside it.
 """
 
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +32,40 @@ class AssociatedEntry:
     depth_timestamp: float
     depth_path: str
     line: int
+
+
+def listed_path(folder: Path, list_path: Path, line: int, entry: str, real_folder: Path | None = None) -> Path:
+    """The file a list line names: ``folder / entry`` normalised, confined to the sequence folder.
+
+    A list comes from an untrusted download as much as an image does, so an entry may not point the
+    pipeline anywhere else on the machine: an absolute path, a ``..`` that climbs out of ``folder`` and a
+    path that leads out through a symlink (the file itself or a folder on the way) are refused. Symlinks
+    that stay inside ``folder`` are fine. The returned path keeps the entry's own spelling (normalised,
+    symlinks not followed), as the frames manifest records it.
+
+    Args:
+        folder: the sequence folder (absolute); where it is itself a symlink, its target is the folder.
+        real_folder: ``os.path.realpath(folder)`` when the caller has it (saves a lookup per entry).
+
+    Raises:
+        InputError: naming ``list_path`` and the line.
+    """
+    if os.path.isabs(entry):
+        raise InputError(list_path, f"line {line}: {entry!r} is an absolute path; list entries must be "
+                         "relative to the sequence folder")
+    path = Path(os.path.normpath(folder / entry))
+    if not _inside(path, folder):
+        raise InputError(list_path, f"line {line}: {entry!r} leads outside the sequence folder {folder}")
+    real = Path(os.path.realpath(path))
+    if not _inside(real, real_folder or Path(os.path.realpath(folder))):
+        raise InputError(list_path, f"line {line}: {entry!r} leads outside the sequence folder {folder} "
+                         f"through a symlink (to {real})")
+    return path
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    """True when ``path`` is ``folder`` or below it (both absolute and normalised)."""
+    return path == folder or folder in path.parents
 
 
 def _read_lines(path: Path) -> list[tuple[int, list[str]]]:
@@ -70,12 +106,16 @@ def read_image_list(path: Path) -> list[ListEntry]:
     """Parse rgb.txt / depth.txt: ``#`` header lines, then ``<timestamp> <relative path>``.
 
     Raises:
-        InputError: missing file, malformed line, no entries, or timestamps not strictly increasing.
+        InputError: missing file, malformed line, a path that leaves the list's folder (see
+            :func:`listed_path`), no entries, or timestamps not strictly increasing.
     """
     entries = []
+    folder = Path(os.path.abspath(path.parent))
+    real = Path(os.path.realpath(folder))
     for lineno, fields in _read_lines(path):
         if len(fields) != 2:
             raise InputError(path, f"line {lineno}: expected '<timestamp> <path>', got {len(fields)} fields")
+        listed_path(folder, path, lineno, fields[1], real)
         entries.append(ListEntry(_timestamp(path, lineno, fields[0]), fields[1], lineno))
     if not entries:
         raise InputError(path, "list is empty: no image entries")
@@ -87,15 +127,19 @@ def read_associations(path: Path) -> list[AssociatedEntry]:
     """Parse associated.txt: ``<rgb_ts> <rgb path> <depth_ts> <depth path>`` per line.
 
     Raises:
-        InputError: missing file, malformed line, no entries, or rgb (or depth) timestamps not
-            strictly increasing.
+        InputError: missing file, malformed line, a path that leaves the list's folder (see
+            :func:`listed_path`), no entries, or rgb (or depth) timestamps not strictly increasing.
     """
     entries = []
+    folder = Path(os.path.abspath(path.parent))
+    real = Path(os.path.realpath(folder))
     for lineno, fields in _read_lines(path):
         if len(fields) != 4:
             raise InputError(
                 path, f"line {lineno}: expected '<rgb_ts> <rgb path> <depth_ts> <depth path>', got {len(fields)} fields"
             )
+        listed_path(folder, path, lineno, fields[1], real)
+        listed_path(folder, path, lineno, fields[3], real)
         entries.append(
             AssociatedEntry(
                 _timestamp(path, lineno, fields[0]), fields[1], _timestamp(path, lineno, fields[2]), fields[3], lineno

@@ -37,6 +37,7 @@ class _FramePair:
 
 
 def _resolve(folder: Path, relative: str) -> Path:
+    """``folder / relative`` normalised; the list parsers already refused entries that leave ``folder``."""
     return Path(os.path.normpath(folder / relative))
 
 
@@ -200,6 +201,10 @@ def ingest_sequence(ref: SequenceRef, dataset: str, conf: IngestConfig | None = 
     folder = Path(ref.path).resolve()
     if not folder.is_dir():
         raise InputError(folder, "sequence folder does not exist")
+    try:
+        os.listdir(folder)
+    except OSError as exc:
+        raise InputError(folder, f"cannot read the sequence folder: {exc.strerror or exc}") from exc
     if not (folder / "rgb.txt").is_file() and not (folder / "associated.txt").is_file():
         raise InputError(folder, "not a sequence folder: no rgb.txt/associated.txt")
     warnings: list[str] = []
