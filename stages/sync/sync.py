@@ -34,6 +34,14 @@ class SyncStageConfig:
     translation_scale_m: float = 0.05
     max_iterations: int = 10
     drop_factor: float = 4.0
+    # Pairs at most this many frames apart are trusted first (checked on short cycles); longer ones must
+    # agree with them. Frames are in time order; all-pairs sequences would otherwise trust pairs half a
+    # sequence apart, where repeated structure (identical walls) gives consistent wrong registrations.
+    short_span: int | None = 4
+    # Longer pairs are used only when they agree with the solution of the short ones this well (generous:
+    # it catches registrations of the wrong place, not drift).
+    long_max_rotation_deg: float = 10.0
+    long_max_translation_m: float = 0.3
     gart_schedule: tuple[float, ...] = (10.0,)
     loop_per_frame: int = 2
     loop_min_gap: int = 30
@@ -103,12 +111,38 @@ def solve(num_frames: int, graph: Graph, config: SyncStageConfig) -> Solution:
         bridged[nodes[labels != int(np.argmax(sizes))]] = True
         pairs, transforms, conf, bridges = syncmatch.bridge_components(len(nodes), pairs, transforms, conf, config.bridge_weight)
         log.info("%d components joined by %d weak bridge edges", components, len(bridges))
+    rejected = _long_edges_against_short(len(nodes), pairs[:num_edges], transforms[:num_edges], conf[:num_edges], config)
+    if rejected.any():
+        conf = conf.clone()
+        conf[:num_edges][torch.from_numpy(rejected)] = 0.0
+        log.info("%d of %d long pairs disagree with the short-pair solution; not used", int(rejected.sum()),
+                 num_edges)
     result = syncmatch.robust_synchronize(len(nodes), pairs, transforms, conf, config.robust())
     poses[nodes] = result.world_from_cam.numpy()
     registered[nodes] = True
-    return Solution(poses, registered, bridged, result.dropped[:num_edges].numpy(),
+    return Solution(poses, registered, bridged, result.dropped[:num_edges].numpy() | rejected,
                     result.rotation_residual_deg[:num_edges].numpy(), result.translation_residual_m[:num_edges].numpy(),
                     components)
+
+
+def _long_edges_against_short(num_views: int, pairs: torch.Tensor, transforms: torch.Tensor, conf: torch.Tensor,
+                              config: SyncStageConfig) -> np.ndarray:
+    """[E] bool: long edges (span > short_span) that the robust solution of the short edges contradicts.
+
+    Only when the short edges alone connect what the whole graph connects; otherwise nothing is rejected.
+    """
+    span = (pairs[:, 1] - pairs[:, 0]).abs()
+    rejected = np.zeros(len(pairs), bool)
+    if config.short_span is None or not bool((span > config.short_span).any()):
+        return rejected
+    short = (span <= config.short_span) & (conf > 0)
+    if int(syncmatch.connected_components(num_views, pairs[short]).max()) != int(
+            syncmatch.connected_components(num_views, pairs[conf > 0]).max()):
+        return rejected
+    base = syncmatch.robust_synchronize(num_views, pairs[short], transforms[short], conf[short], config.robust())
+    rot, trans = syncmatch.pair_residuals(base.world_from_cam, pairs, transforms)
+    bad = (rot.numpy() > config.long_max_rotation_deg) | (trans.numpy() > config.long_max_translation_m)
+    return bad & (span > config.short_span).numpy()
 
 
 def pose_loop_candidates(world_from_cam: np.ndarray, registered: np.ndarray, known: set[tuple[int, int]],
