@@ -63,3 +63,22 @@ def test_pose_loops_pair_revisits_far_apart_in_time() -> None:
     loops = pose_loop_candidates(poses, np.ones(n, bool), set(), conf)
     assert len(loops) > 0 and set((loops[:, 1] - loops[:, 0]).tolist()) == {50}
     assert len(pose_loop_candidates(poses, np.ones(n, bool), {tuple(p) for p in loops.tolist()}, conf)) == 0
+
+
+def test_consistent_wrong_long_pairs_do_not_outvote_the_short_ones() -> None:
+    """Repeated structure (identical walls) registers far-apart frames consistently but 90 degrees off."""
+    n = 30
+    truth = random_walk_poses(n, torch.Generator().manual_seed(2), step_deg=2.0, step_m=0.03).numpy()
+    turn = np.eye(4)
+    turn[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    ghost = truth.copy()
+    ghost[15:] = turn @ truth[15:]  # where the second half "seems" to be, seen from the first half
+    short = [(i, j) for i in range(n) for j in range(i + 1, min(n, i + 4))]
+    cross = [(i, j) for i in range(15) for j in range(15, n) if j - i > 4]
+    rel_short = relative_transforms(torch.from_numpy(truth), torch.tensor(short)).numpy()
+    rel_cross = relative_transforms(torch.from_numpy(ghost), torch.tensor(cross)).numpy()
+    graph = Graph(np.array(short + cross), np.concatenate([rel_short, rel_cross]), np.ones(len(short) + len(cross)))
+    assert len(cross) > len(short)  # the wrong pairs are the majority
+    solution = solve(n, graph, SyncStageConfig())
+    assert _aligned_error(solution.world_from_cam, truth, list(range(n))) < 1e-5
+    assert solution.dropped[len(short):].all() and not solution.dropped[:len(short)].any()
