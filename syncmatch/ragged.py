@@ -102,9 +102,10 @@ def _check_inputs(
 
 
 def _pad(tensors: list[torch.Tensor], rows: int, device: torch.device) -> torch.Tensor:
-    out = torch.zeros(len(tensors), rows, tensors[0].shape[1], dtype=torch.float32, device=device)
-    for q, t in enumerate(tensors):
-        out[q, : t.shape[0]] = t.to(device=device, dtype=torch.float32)
+    """[T_q x C] tensors -> [Q x rows x C] float32, zero-padded (one native call, no Python row loop)."""
+    out = torch.nn.utils.rnn.pad_sequence([t.to(device=device, dtype=torch.float32) for t in tensors], batch_first=True)
+    if out.shape[1] < rows:
+        out = torch.nn.functional.pad(out, (0, 0, 0, rows - out.shape[1]))
     return out
 
 

@@ -10,7 +10,8 @@ class FeatureConfig:
     """How keypoints are detected, described and lifted to 3D.
 
     backend: ``rootsift`` (OpenCV SIFT, RootSIFT descriptors) or ``syncmatch`` (the library's learned
-    dense features, from ``checkpoint`` or a seeded random initialisation when it is None).
+    dense features from ``checkpoint``: None = the shipped checkpoint ``checkpoints/syncmatch_synth_v1.pt``,
+    ``"random"`` = a seeded random initialisation, else a checkpoint path).
     max_keypoints / min_keypoints: a frame keeps at most max lifted keypoints; rootsift lowers its
     contrast threshold (halving from ``contrast_threshold``, at most ``threshold_steps`` times) until
     at least min keypoints are lifted, so texture-poor frames still get a usable number.

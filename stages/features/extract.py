@@ -41,9 +41,14 @@ def extract_sequence(frames: pa.Table, store_dir: Path, config: FeatureConfig) -
     out: list[dict] = []
     try:
         if learned is None:
+            thr = None
             for row in track(rows_in, f"features {sequence}"):
                 camera = Camera.from_row(row)
-                kp, pts, desc, found, thr = detect_lifted(load_grey(row), load_depth(row), camera, config)
+                # Start one step above where the previous frame ended: a texture-poor stretch does not
+                # redo the same failed detections on every frame, and the threshold can climb back.
+                start = None if thr is None else 2.0 * thr
+                kp, pts, desc, found, thr = detect_lifted(load_grey(row), load_depth(row), camera, config,
+                                                          start_threshold=start)
                 out.append(_row(row, config, writer.append(kp, pts, desc), len(kp), found, thr, store_dir))
         else:
             batches = [rows_in[s: s + config.batch_size] for s in range(0, len(rows_in), config.batch_size)]

@@ -25,21 +25,51 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+#: The checkpoint shipped in the repository (trained self-supervised on synthetic sequences; README "Training").
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "syncmatch_synth_v1.pt"
+#: ``FeatureConfig.checkpoint`` value asking for the seeded random initialisation.
+RANDOM_INIT = "random"
+
+
+def resolve_checkpoint(checkpoint: str | None) -> Path | None:
+    """The checkpoint file a ``FeatureConfig.checkpoint`` value means; None = seeded random initialisation.
+
+    None -> the shipped checkpoint when it exists (else random initialisation, logged); ``"random"`` -> random
+    initialisation; anything else is a path.
+    """
+    if checkpoint == RANDOM_INIT:
+        return None
+    if checkpoint is None:
+        if SHIPPED_CHECKPOINT.is_file():
+            return SHIPPED_CHECKPOINT
+        log.warning("shipped checkpoint %s is missing: using a seeded random initialisation", SHIPPED_CHECKPOINT)
+        return None
+    return Path(checkpoint)
+
+
+def random_backbone(seed: int) -> ResNetBackbone:
+    """The default backbone with weights drawn from ``seed`` (the global torch RNG is left as it was)."""
+    generator_state = torch.random.get_rng_state()
+    torch.manual_seed(seed)
+    model = ResNetBackbone(BackboneConfig())
+    torch.random.set_rng_state(generator_state)
+    return model
+
+
+def open_checkpoint(path: str | Path) -> ResNetBackbone:
+    """A backbone checkpoint (float16 or float32 weights) as a float32 model; bad files -> InputError naming it."""
+    path = Path(path)
+    try:
+        model, _ = load_checkpoint(path)
+    except CheckpointError as exc:
+        raise InputError(path, str(exc).removeprefix(f"{path}: ")) from exc
+    return model
+
+
 def load_backbone(config: FeatureConfig, device: torch.device) -> ResNetBackbone:
-    """The backbone from ``config.checkpoint``, or a seeded random initialisation when None."""
-    if config.checkpoint is None:
-        generator_state = torch.random.get_rng_state()
-        torch.manual_seed(config.seed)
-        model = ResNetBackbone(BackboneConfig())
-        torch.random.set_rng_state(generator_state)
-    else:
-        path = Path(config.checkpoint)
-        if not path.is_file():
-            raise InputError(path, "checkpoint file does not exist")
-        try:
-            model, _ = load_checkpoint(path)
-        except CheckpointError as exc:
-            raise InputError(path, str(exc)) from exc
+    """The backbone ``config.checkpoint`` names (see :func:`resolve_checkpoint`), in eval mode on ``device``."""
+    path = resolve_checkpoint(config.checkpoint)
+    model = random_backbone(config.seed) if path is None else open_checkpoint(path)
     return model.to(device).eval()
 
 

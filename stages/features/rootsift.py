@@ -17,17 +17,20 @@ def rootsift(descriptors: np.ndarray) -> np.ndarray:
     return np.sqrt(d)
 
 
-def detect_lifted(grey: np.ndarray, depth: np.ndarray, camera: Camera, config: FeatureConfig
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float]:
+def detect_lifted(grey: np.ndarray, depth: np.ndarray, camera: Camera, config: FeatureConfig,
+                  start_threshold: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float]:
     """Detect, describe and lift one frame, lowering the SIFT contrast threshold on texture-poor frames.
+
+    ``start_threshold``: where to start instead of ``contrast_threshold`` (never above it).
 
     grey: [H x W] uint8, depth: [H x W] metres
     -> (keypoints [K x 2] undistorted px, points [K x 3] camera frame, descriptors [K x 128],
         detected count, contrast threshold used)
     """
-    threshold = config.contrast_threshold
+    threshold = config.contrast_threshold if start_threshold is None else min(start_threshold, config.contrast_threshold)
+    floor = config.contrast_threshold / 2 ** config.threshold_steps
     best: tuple[np.ndarray, np.ndarray, np.ndarray, int, float] | None = None
-    for step in range(config.threshold_steps + 1):
+    while True:
         # Detect more than we keep: depth lifting and the edge test remove some.
         sift = cv2.SIFT_create(nfeatures=2 * config.max_keypoints, contrastThreshold=threshold,
                                edgeThreshold=config.edge_threshold)
@@ -47,7 +50,7 @@ def detect_lifted(grey: np.ndarray, depth: np.ndarray, camera: Camera, config: F
                       0, threshold)
         if best is None or len(result[0]) > len(best[0]):
             best = result
-        if len(result[0]) >= config.min_keypoints or step == config.threshold_steps:
+        if len(result[0]) >= config.min_keypoints or threshold <= floor * 1.0001:
             break
         threshold /= 2.0
     assert best is not None

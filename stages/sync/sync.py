@@ -43,7 +43,7 @@ class SyncStageConfig:
     long_max_rotation_deg: float = 10.0
     long_max_translation_m: float = 0.3
     gart_schedule: tuple[float, ...] = (10.0,)
-    loop_per_frame: int = 2
+    loop_per_frame: int = 1
     loop_min_gap: int = 30
     loop_max_distance_m: float = 0.75
     loop_max_angle_deg: float = 35.0
@@ -238,15 +238,17 @@ def synchronize_sequence(store: FeatureStore, timestamps: np.ndarray, cameras: n
         if len(loops):
             loops = loops[predicted_overlap(store, solution.world_from_cam, cameras, loops) >= config.min_overlap]
         if len(loops):
-            new = register_pairs(store, loops, registration, seed=seed + 7)
+            # Proposed from the poses, so matched the GART way straight away (and not again below).
+            lam = config.gart_schedule[0] if config.gart_schedule else 0.0
+            new = register_pairs(store, loops, registration, solution.world_from_cam, lam, seed=seed + 7)
             loops_proposed, loops_accepted = len(new), sum(r.accepted for r in new)
             regs = regs + new
             kinds = kinds + ["loop"] * len(new)
             solution = solve(n, Graph.from_registrations(regs), config)
     items = list(zip(regs, kinds))
     for step, lam in enumerate(config.gart_schedule):
-        usable = [k for k, (r, _) in enumerate(items)
-                  if solution.registered[r.i] and solution.registered[r.j] and store.counts[r.i] and store.counts[r.j]]
+        usable = [k for k, (r, kind) in enumerate(items) if (kind != "loop" or step > 0)
+                  and solution.registered[r.i] and solution.registered[r.j] and store.counts[r.i] and store.counts[r.j]]
         if usable:  # pairs the poses say cannot overlap would only waste time (accepted ones are kept)
             pairs = np.array([[items[k][0].i, items[k][0].j] for k in usable], dtype=np.int64)
             overlap = predicted_overlap(store, solution.world_from_cam, cameras, pairs)
