@@ -22,6 +22,7 @@ from stages.ingest import DownloadConfig, DownloadError, download_eth3d
 from . import __version__
 from .config import PRESETS, DatasetName, RunConfig, apply_setting
 from .context import RunContext
+from .executors import Executor, ExecutorKind, ExecutorUnavailable, make_executor
 from .layout import RunLayout, safe_name
 from .lock import RunDirBusy, RunDirLock
 from .logs import setup_logging
@@ -98,6 +99,33 @@ BackendOpt = Annotated[Optional[Backend], typer.Option("--backend", help="Featur
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override an estimator setting, e.g. --set match.candidates.window=6 --set refine.method=none (saved with the run).")]
 CheckpointOpt = Annotated[Optional[Path], typer.Option("--checkpoint", help="Backbone checkpoint for --backend syncmatch (default: random initialisation).")]
 PosesOpt = Annotated[Optional[str], typer.Option("--poses", help="Poses label '<method>-pass<k>' (default: the newest in the run).")]
+ExecutorOpt = Annotated[ExecutorKind, typer.Option("--executor", help="Where units run: 'local' (this machine; see --jobs) or 'ray' (a Ray cluster, or a local Ray instance; needs pip install syncpose[ray]).")]
+JobsOpt = Annotated[int, typer.Option("--jobs", "-j", min=1, help="Units at a time: a local process pool of N workers (--executor local), or the CPUs of the local Ray instance (--executor ray; default all).")]
+RayAddressOpt = Annotated[Optional[str], typer.Option("--ray-address", help="Join this Ray cluster ('auto' or HOST:PORT) instead of starting a local instance; the run directory must be on a filesystem every node mounts at the same path.")]
+RetriesOpt = Annotated[int, typer.Option("--retries", min=0, help="Times a unit is retried when its worker process dies (pool or Ray); a unit's own errors are not retried.")]
+
+
+_executors: dict[tuple, Executor] = {}
+
+
+def _executor(kind: ExecutorKind, jobs: int, ray_address: str | None, retries: int) -> Executor:
+    """The command's executor (one per command, made on first use, closed by _finish)."""
+    key = (ExecutorKind(kind), jobs, ray_address, retries)
+    if key not in _executors:
+        try:
+            _executors[key] = make_executor(*key)
+        except (ExecutorUnavailable, ValueError) as exc:
+            raise _fail(str(exc)) from exc
+        log.info("executor: %s", _executors[key].describe())
+    return _executors[key]
+
+
+def _close_executors() -> None:
+    while _executors:
+        _executors.popitem()[1].close()
+
+
+atexit.register(_close_executors)
 
 
 def _split(names: str | None) -> list[str] | None:
@@ -196,6 +224,7 @@ def _release_lock() -> None:
 def _hold_lock(run_dir: Path) -> None:
     """Lock the run directory until the command finishes (released by the OS if the process dies; a lock
     left by an earlier command of the same process, as in tests, is released first)."""
+    _close_executors()
     _release_lock()
     lock = RunDirLock(run_dir)
     try:
@@ -245,6 +274,7 @@ def _warn_if_ingest_is_out_of_date(ctx: RunContext) -> None:
 
 
 def _finish(reports: list[StageReport]) -> None:
+    _close_executors()
     _release_lock()
     failed = {unit: err for r in reports for unit, err in r.failed.items()}
     for report in reports:
@@ -267,13 +297,14 @@ def _guard(fn, *args, **kwargs):  # noqa: ANN001, ANN202 - tiny adapter turning 
 def ingest(
     dataset: DatasetOpt = None, root: RootOpt = None, run_dir: RunDirOpt = None, sequences: SequencesOpt = None,
     force: ForceOpt = False, dry_run: DryRunOpt = False, seed: SeedOpt = 0, base_url: BaseUrlOpt = None,
-    verify_images: VerifyOpt = None, verbose: VerboseOpt = False,
+    verify_images: VerifyOpt = None, verbose: VerboseOpt = False, executor: ExecutorOpt = ExecutorKind.local,
+    jobs: JobsOpt = 1, ray_address: RayAddressOpt = None, retries: RetriesOpt = 3,
 ) -> None:
     """Read every sequence (downloading ETH3D or rendering the demo when missing) into manifests."""
     config = _new_config(dataset, root, run_dir, sequences, seed, base_url, verify_images, force)
     ctx = _start(config, verbose, "ingest", dry_run)
     _finish([_guard(run_stage, IngestStep(ctx, force=force), ctx.layout, force=force, dry_run=dry_run,
-                    on_planned=config.save)])
+                    on_planned=config.save, executor=_executor(executor, jobs, ray_address, retries))])
 
 
 @app.command()
@@ -281,7 +312,8 @@ def export(
     run_dir: RunDirOpt = None, format: FormatOpt = ExportFormat.TUM, source: SourceOpt = Source.poses,
     poses: PosesOpt = None, out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: <run-dir>/exports/<gt or poses label>/<format>).")] = None,
     dataset: DatasetOpt = None, sequences: SequencesOpt = None, force: ForceOpt = False, dry_run: DryRunOpt = False,
-    verbose: VerboseOpt = False,
+    verbose: VerboseOpt = False, executor: ExecutorOpt = ExecutorKind.local, jobs: JobsOpt = 1,
+    ray_address: RayAddressOpt = None, retries: RetriesOpt = 3,
 ) -> None:
     """Write poses as TUM (ETH3D submission), COLMAP, nerfstudio or ScanNet files."""
     if out is not None and out.exists() and not out.is_dir():
@@ -291,7 +323,8 @@ def export(
     _warn_if_ingest_is_out_of_date(ctx)
     pose_source = _guard(resolve_source, ctx, source.value, poses)
     step = ExportStep(ctx, format, pose_source, out)
-    report = _guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run)
+    report = _guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run,
+                    executor=_executor(executor, jobs, ray_address, retries))
     if not dry_run:
         log.info("exported to %s", step.out_dir)
     _finish([report])
@@ -305,6 +338,8 @@ def evaluate(
     label: Annotated[Optional[str], typer.Option("--label", help="Name for this estimate in reports (default: the poses label, or file-<trajectory file or folder name>).")] = None,
     source: SourceOpt = Source.poses, poses: PosesOpt = None, dataset: DatasetOpt = None, sequences: SequencesOpt = None,
     force: ForceOpt = False, dry_run: DryRunOpt = False, verbose: VerboseOpt = False,
+    executor: ExecutorOpt = ExecutorKind.local, jobs: JobsOpt = 1, ray_address: RayAddressOpt = None,
+    retries: RetriesOpt = 3,
 ) -> None:
     """Score estimates by ETH3D's rules (ATE RMSE after SE(3)/Sim(3) alignment, RPE, success, AUC)."""
     config = _existing_config(dataset, run_dir, sequences)
@@ -316,7 +351,8 @@ def evaluate(
                             whole_dataset=trajectory.is_dir())
     else:
         step = EvaluateStep(ctx, source=_guard(resolve_source, ctx, source.value, poses), label=label)
-    _finish([_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run)])
+    _finish([_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run,
+                    executor=_executor(executor, jobs, ray_address, retries))])
 
 
 def _trajectory_files(ctx: RunContext, trajectory: Path, sequence: str | None) -> dict[str, Path | None]:
@@ -371,12 +407,13 @@ def _apply_estimator_options(config: RunConfig, backend: Backend | None, checkpo
         config.estimate.features.checkpoint = str(checkpoint.resolve())
 
 
-def _estimate(ctx: RunContext, chosen: list[str], force: bool, dry_run: bool, pass_: int = 0) -> list[StageReport]:
+def _estimate(ctx: RunContext, chosen: list[str], force: bool, dry_run: bool, pass_: int = 0,
+              executor: Executor | None = None) -> list[StageReport]:
     """Run the chosen estimator stages of one pass."""
     reports = []
     for step in estimator_steps(ctx, pass_):
         if step.name in chosen:
-            reports.append(_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run))
+            reports.append(_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run, executor=executor))
     return reports
 
 
@@ -391,7 +428,8 @@ def annotate(
     method: Annotated[Method, typer.Option("--method", help="syncpose (the estimator stages) or a baseline: colmap, glomap, open3d, orbslam3 (needs pip install syncpose[orbslam3]).")] = Method.syncpose,
     orb_vocabulary: Annotated[Optional[Path], typer.Option("--orb-vocabulary", help="ORBvoc.txt for --method orbslam3 (default: one built from the dataset's own frames).")] = None,
     force: ForceOpt = False, dry_run: DryRunOpt = False, seed: SeedOpt = 0, base_url: BaseUrlOpt = None,
-    verify_images: VerifyOpt = None, verbose: VerboseOpt = False,
+    verify_images: VerifyOpt = None, verbose: VerboseOpt = False, executor: ExecutorOpt = ExecutorKind.local,
+    jobs: JobsOpt = 1, ray_address: RayAddressOpt = None, retries: RetriesOpt = 3,
 ) -> None:
     """Run the whole plan for a dataset: ingest, features, match, sync, refine, export, evaluate."""
     order = list(StageName)
@@ -408,11 +446,11 @@ def annotate(
     reports: list[StageReport] = []
     if StageName.ingest.value in chosen:
         reports.append(_guard(run_stage, IngestStep(ctx, force=force), ctx.layout, force=force, dry_run=dry_run,
-                              on_planned=config.save))
+                              on_planned=config.save, executor=_executor(executor, jobs, ray_address, retries)))
     elif not dry_run:
         config.save()
     if method is Method.syncpose:
-        reports.extend(_estimate(ctx, chosen, force, dry_run))
+        reports.extend(_estimate(ctx, chosen, force, dry_run, executor=_executor(executor, jobs, ray_address, retries)))
         label = estimate_label(config.estimate.features.backend, 0)
     else:
         if orb_vocabulary is not None:
@@ -421,7 +459,8 @@ def annotate(
         if step.unavailable:
             raise _fail(f"--method {method.value}: {step.unavailable}")
         if any(s in chosen for s in ESTIMATOR_STAGES):
-            reports.append(_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run))
+            reports.append(_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run,
+                                  executor=_executor(executor, jobs, ray_address, retries)))
         label = step.label
     labels = [label] if label in pose_labels(ctx) else []
     if not labels and any(s in chosen for s in ("export", "evaluate")):
@@ -430,9 +469,11 @@ def annotate(
         pose_source = resolve_source(ctx, Source.poses.value, name)
         if "export" in chosen:
             for fmt in export_formats:
-                reports.append(_guard(run_stage, ExportStep(ctx, fmt, pose_source), ctx.layout, force=force, dry_run=dry_run))
+                reports.append(_guard(run_stage, ExportStep(ctx, fmt, pose_source), ctx.layout, force=force, dry_run=dry_run,
+                                      executor=_executor(executor, jobs, ray_address, retries)))
         if "evaluate" in chosen:
-            reports.append(_guard(run_stage, EvaluateStep(ctx, source=pose_source), ctx.layout, force=force, dry_run=dry_run))
+            reports.append(_guard(run_stage, EvaluateStep(ctx, source=pose_source), ctx.layout, force=force, dry_run=dry_run,
+                                  executor=_executor(executor, jobs, ray_address, retries)))
     if not dry_run:
         _print_quality(ctx, labels)
     _finish(reports)
@@ -457,13 +498,15 @@ def _stage_command(stage: str):  # noqa: ANN202 - builds one typer command per e
         dataset: DatasetOpt = None, run_dir: RunDirOpt = None, sequences: SequencesOpt = None,
         backend: BackendOpt = None, checkpoint: CheckpointOpt = None, settings: SetOpt = None,
         force: ForceOpt = False, dry_run: DryRunOpt = False, verbose: VerboseOpt = False,
+        executor: ExecutorOpt = ExecutorKind.local, jobs: JobsOpt = 1, ray_address: RayAddressOpt = None,
+        retries: RetriesOpt = 3,
     ) -> None:
         config = _existing_config(dataset, run_dir, sequences)
         _apply_estimator_options(config, backend, checkpoint, settings)
         ctx = _start(config, verbose, stage, dry_run)
         if not dry_run:
             config.save()
-        _finish(_estimate(ctx, [stage], force, dry_run))
+        _finish(_estimate(ctx, [stage], force, dry_run, executor=_executor(executor, jobs, ray_address, retries)))
 
     command.__doc__ = {
         "features": "Detect, describe and lift keypoints of every frame (rootsift or syncmatch backend).",

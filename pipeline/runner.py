@@ -10,6 +10,10 @@ not a failure of one unit: every later write would fail the same way, and record
 writes (and, for ingest, dropping the sequence's previous frames). The stage stops at once, records
 nothing for the unit, and the error goes up to the command (exit 2). Units finished before stay done;
 the rerun after the fault is fixed picks up where it stopped and ends as an uninterrupted run would.
+
+Where the units run is the executor's business (:mod:`pipeline.executors`): one after another in this
+process (the default), on a local process pool, or as Ray tasks. Whatever runs them, this module decides
+what to skip and the driver alone writes the completion records, after a unit's outputs are durable.
 """
 
 from __future__ import annotations
@@ -73,11 +77,34 @@ class Unit:
         return "/".join(parts)
 
 
+@dataclass(frozen=True)
+class Resources:
+    """What one unit of a stage asks an executor for: CPU cores, and a GPU: ``none``, ``auto`` (one when
+    the cluster has GPUs, else the CPU) or ``required`` (never scheduled where there is none)."""
+
+    cpus: float = 1.0
+    gpu: str = "none"
+
+
 class Stage(ABC):
-    """A stage of the graph. ``plan`` must be cheap and free of side effects; ``prepare`` may fetch data."""
+    """A stage of the graph. ``plan`` must be cheap and free of side effects; ``prepare`` may fetch data.
+
+    The constructor's arguments are recorded (``init_args``) so an executor running units in other
+    processes can build the same stage there again (see :mod:`pipeline.executors.spec`); a stage needs
+    nothing of its own for that.
+    """
 
     name: str = ""
     params: dict[str, Any] = {}
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> Stage:
+        self = super().__new__(cls)
+        self.init_args = (args, kwargs)
+        return self
+
+    def resources(self) -> Resources:
+        """What each unit needs where it runs (one CPU core unless a stage says otherwise)."""
+        return Resources()
 
     def prepare(self) -> None:
         """Make the stage's inputs available (download, synthesize); runs before ``plan``, not on dry runs."""
@@ -136,11 +163,13 @@ def run_stage(
     force: bool = False,
     dry_run: bool = False,
     on_planned: Callable[[], object] | None = None,
+    executor: Any = None,
 ) -> StageReport:
     """Run every unit of ``stage`` that is not already done; never stops at a failing unit.
 
     ``on_planned`` runs once the inputs proved readable (after ``plan``), before any unit: the CLI saves
-    the run's configuration there, so a mistyped command leaves no configuration behind.
+    the run's configuration there, so a mistyped command leaves no configuration behind. ``executor``
+    (a :class:`pipeline.executors.Executor`) runs the units; by default one after another in this process.
     """
     store = StateStore(layout)
     log.info("%s config: %s", stage.name, json.dumps(to_plain(stage.effective_config()), sort_keys=True))
@@ -163,9 +192,15 @@ def run_stage(
     if dry_run:
         log.info("%s (dry run): %d to run, %d up to date", stage.name, len(todo), len(report.skipped))
         return report
+    if executor is None:
+        from .executors.local import LocalExecutor
+
+        executor = LocalExecutor()
     try:
-        for unit in track(todo, f"{stage.name}", total=len(todo)):
-            _run_unit(unit, store, report)
+        try:
+            executor.run_units(stage, todo, store, report)
+        finally:
+            _plan_order(report, units)
         faults.checkpoint("before-finish")
         stage.finish(report)
     except OSError as exc:  # StorageError included
@@ -183,6 +218,48 @@ def run_stage(
         raise error from exc
     log.info(report.line())
     return report
+
+
+def run_units_here(units: list[Unit], store: StateStore, report: StageReport, description: str) -> None:
+    """The sequential executor: each unit in this process, in plan order."""
+    for unit in track(units, description, total=len(units)):
+        _run_unit(unit, store, report)
+
+
+def _plan_order(report: StageReport, units: list[Unit]) -> None:
+    """Units finish in any order on a pool: the report lists them in plan order, as a sequential run does."""
+    order = {u.id: k for k, u in enumerate(units)}
+    report.written.sort(key=lambda uid: order.get(uid, len(order)))
+    report.failed = dict(sorted(report.failed.items(), key=lambda kv: order.get(kv[0], len(order))))
+
+
+def finish_unit(unit: Unit, store: StateStore, report: StageReport, status: str, seconds: float,
+                outputs: list[str] | None = None, summary: str | None = None, error: str | None = None) -> None:
+    """The driver's half of a unit that ran elsewhere: its record (done only now that the outputs are
+    durable), or its failure recorded as the sequential runner records it."""
+    start = time.perf_counter() - seconds
+    if status == FAILED:
+        _record_failure(unit, store, report, error or "failed", start)
+        return
+    faults.checkpoint("after-work")
+    paths = [store.relative(Path(p)) for p in outputs or []]
+    _write_record(unit, store, DONE, start, outputs=paths, summary=summary)
+    faults.checkpoint("after-record")
+    report.written.append(unit.id)
+    log.info("%s: %s (%.1f s)", unit.id, summary or "done", seconds)
+
+
+def classify_unit_error(exc: BaseException, where: Path) -> tuple[str, str | BaseException]:
+    """How a unit's exception counts: ``("storage", StorageError)`` stops the command; ``("failed",
+    message)`` is recorded for the unit (the same rules as the sequential runner)."""
+    if isinstance(exc, StorageError):
+        return "storage", exc
+    if isinstance(exc, (InputError, ManifestError)):
+        return "failed", str(exc)
+    fault = _storage_fault(exc, where)
+    if fault is not None:
+        return "storage", fault
+    return "failed", f"{type(exc).__name__}: {exc}"
 
 
 def _run_unit(unit: Unit, store: StateStore, report: StageReport) -> None:

@@ -29,7 +29,7 @@ from stages.sync import synchronize_sequence
 
 from ..context import RunContext, manifest_fingerprint
 from ..fingerprint import fingerprint
-from ..runner import Stage, Unit, UnitResult, unplannable_unit
+from ..runner import Resources, Stage, Unit, UnitResult, unplannable_unit
 from ..state import FAILED, StateStore
 
 log = logging.getLogger("syncpose.pipeline")
@@ -98,6 +98,14 @@ class FeaturesStep(EstimatorStep):
 
     def settings(self) -> Any:
         return self.conf.features
+
+    def resources(self) -> Resources:
+        """The learned backend runs its backbone on a GPU where there is one (``device`` auto) or must
+        (``cuda``); RootSIFT is CPU work."""
+        if self.conf.features.backend != "syncmatch":
+            return Resources()
+        device = self.conf.features.device
+        return Resources(gpu="required" if device.startswith("cuda") else "auto" if device == "auto" else "none")
 
     def unit(self, sequence: str) -> Unit:
         layout = self.ctx.layout

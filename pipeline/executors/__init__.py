@@ -1,0 +1,96 @@
+"""Executors: where the units of a stage run. The runner decides what runs; an executor only runs it.
+
+- ``local`` (the default): one unit after another in this process, as the runner always did; with
+  ``--jobs N`` (N > 1) a local process pool (:class:`ProcessPool`).
+- ``ray``: units as Ray tasks, on a local Ray instance started (and shut down) by the command, or on an
+  existing cluster (``--ray-address auto|HOST:PORT``). Ray is an optional extra: ``pip install 'syncpose[ray]'``.
+
+The guarantees do not depend on the executor. Only the driver (the command's own process) reads and
+writes completion records: a worker runs the unit's ``work`` (whose writes are atomic) and returns what it
+wrote; the driver records the unit as done only after that, or records the failure as the sequential
+runner would (the unit's ``on_failure`` runs on the driver too). A storage fault stops the command; a lost
+worker (SIGKILL, OOM, a node gone) is retried up to ``retries`` times and recorded as failed after that.
+
+Units are closures over their step, which do not travel between processes. A worker gets the stage as
+picklable data instead (:class:`StageSpec`: the step's class, its constructor arguments and the run
+configuration as plain data), builds the step again, plans it once per process and runs the unit with the
+same id, after checking that its fingerprint is the one the driver planned.
+"""
+
+from __future__ import annotations
+
+import enum
+import importlib.util
+from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING
+
+from .spec import StageSpec
+
+if TYPE_CHECKING:
+    from ..runner import Stage, StageReport, Unit
+    from ..state import StateStore
+
+RAY_INSTALL = "pip install 'syncpose[ray]' (or: pip install 'ray>=2.9')"
+
+
+class ExecutorKind(str, enum.Enum):
+    local = "local"
+    ray = "ray"
+
+
+class ExecutorUnavailable(RuntimeError):
+    """The executor asked for cannot run here (Ray not installed, no GPU for a stage that requires one...)."""
+
+
+class Executor(ABC):
+    """Runs the units the runner hands it; ``close`` releases processes or the Ray connection."""
+
+    name = "executor"
+
+    @abstractmethod
+    def run_units(self, stage: Stage, units: list[Unit], store: StateStore, report: StageReport) -> None:
+        """Run ``units`` (none of them done) and record each through the runner's functions."""
+
+    def close(self) -> None:
+        """Release what the executor started (idempotent)."""
+
+    def describe(self) -> str:
+        return self.name
+
+    def __enter__(self) -> Executor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def ray_available() -> bool:
+    return importlib.util.find_spec("ray") is not None
+
+
+def make_executor(kind: ExecutorKind | str = ExecutorKind.local, jobs: int = 1, ray_address: str | None = None,
+                  retries: int = 3) -> Executor:
+    """The executor for ``--executor/--jobs/--ray-address/--retries``; raises ExecutorUnavailable for Ray
+    when it is not installed (checked now, before any unit runs)."""
+    kind = ExecutorKind(kind)
+    if jobs < 1:
+        raise ValueError(f"--jobs must be at least 1, got {jobs}")
+    if kind is ExecutorKind.ray:
+        if not ray_available():
+            raise ExecutorUnavailable(f"--executor ray needs Ray, which is not installed: {RAY_INSTALL}")
+        from .ray_executor import RayExecutor
+
+        return RayExecutor(address=ray_address, num_cpus=jobs if jobs > 1 else None, retries=retries)
+    if ray_address is not None:
+        raise ValueError("--ray-address goes with --executor ray")
+    if jobs > 1:
+        from .pool import ProcessPool
+
+        return ProcessPool(jobs, retries=retries)
+    from .local import LocalExecutor
+
+    return LocalExecutor()
+
+
+__all__ = ["Executor", "ExecutorKind", "ExecutorUnavailable", "StageSpec", "make_executor", "ray_available",
+           "RAY_INSTALL"]

@@ -1,0 +1,169 @@
+"""What runs in a worker process (pool or Ray): build the stage from its spec, plan it once, run one unit.
+
+A worker never touches completion records. It returns a :class:`UnitOutcome`: what the unit wrote, or why
+it failed (classified as the sequential runner does), with the log lines the unit emitted so the driver
+can put them in the run's log file under the unit's id.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import socket
+import threading
+import time
+import traceback
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from stages.common import InputError
+from manifests import ManifestError
+
+from ..runner import classify_unit_error
+from .spec import StageSpec
+
+if TYPE_CHECKING:
+    from ..runner import Unit
+
+log = logging.getLogger("syncpose.pipeline")
+
+DONE, FAILED, STORAGE = "done", "failed", "storage"
+_CACHE_SIZE = 8
+_planned: OrderedDict[str, dict[str, Unit]] = OrderedDict()  # spec key -> unit id -> unit, per process
+_in_pool = False
+
+
+@dataclass
+class UnitOutcome:
+    unit_id: str
+    status: str  # DONE, FAILED or STORAGE
+    seconds: float
+    outputs: list[str] = field(default_factory=list)  # absolute paths
+    summary: str | None = None
+    error: str | None = None
+    storage: BaseException | None = None  # the StorageError that must stop the command
+    logs: list[tuple[int, str, str]] = field(default_factory=list)  # (level, logger name, message)
+    worker: str = ""
+
+
+class _Capture(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.records: list[tuple[int, str, str]] = []
+        self._formatter = logging.Formatter()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = record.getMessage()
+            if record.exc_info:
+                text += "\n" + self._formatter.formatException(record.exc_info)
+            self.records.append((record.levelno, record.name, text))
+        except Exception:  # noqa: BLE001 - a bad log call must not fail the unit
+            self.handleError(record)
+
+
+def _units(spec: StageSpec) -> dict[str, Unit]:
+    key = spec.key
+    if key in _planned:
+        _planned.move_to_end(key)
+        return _planned[key]
+    units = {u.id: u for u in spec.build().plan()}
+    _planned[key] = units
+    while len(_planned) > _CACHE_SIZE:
+        _planned.popitem(last=False)
+    return units
+
+
+def execute_unit(spec: StageSpec, unit_id: str, fingerprint: str) -> UnitOutcome:
+    """Run the unit ``unit_id`` of the stage ``spec`` describes; never raises for the unit's own errors."""
+    start = time.perf_counter()
+    worker = f"{socket.gethostname()}:{os.getpid()}"
+    capture = _Capture()
+    logger = logging.getLogger("syncpose")
+    saved = (logger.level, logger.propagate)
+    logger.addHandler(capture)
+    logger.setLevel(logging.DEBUG)
+    logger.propagate = False
+
+    def outcome(status: str, **fields: object) -> UnitOutcome:
+        return UnitOutcome(unit_id, status, time.perf_counter() - start, logs=capture.records, worker=worker,
+                           **fields)  # type: ignore[arg-type]
+
+    try:
+        try:
+            units = _units(spec)
+        except Exception as exc:  # noqa: BLE001 - planning failed here though it worked on the driver
+            log.exception("%s: the worker could not plan stage %s", unit_id, spec.stage)
+            kind, detail = classify_unit_error(exc, spec.run_dir)
+            if kind == STORAGE:
+                return outcome(STORAGE, storage=detail)
+            return outcome(FAILED, error=f"the worker could not plan the stage: {detail}")
+        unit = units.get(unit_id)
+        if unit is None:
+            return outcome(FAILED, error="the worker's plan of the stage has no such unit (did the inputs change "
+                                         "while the command ran?)")
+        if unit.fingerprint != fingerprint:
+            return outcome(FAILED, error=f"the inputs changed while the command ran: planned as {fingerprint}, "
+                                         f"the worker sees {unit.fingerprint}; run the command again")
+        _set_name("sp-unit")
+        try:
+            result = unit.work()
+        except Exception as exc:  # noqa: BLE001 - classified below as the sequential runner does
+            kind, detail = classify_unit_error(exc, spec.run_dir)
+            if kind == STORAGE:
+                return outcome(STORAGE, storage=detail)
+            if not isinstance(exc, (InputError, ManifestError)):
+                log.error("%s failed unexpectedly\n%s", unit_id, traceback.format_exc().rstrip())
+            return outcome(FAILED, error=str(detail))
+        finally:
+            _set_name("sp-idle")
+        return outcome(DONE, outputs=[str(Path(p).resolve()) for p in result.outputs], summary=result.summary)
+    finally:
+        logger.removeHandler(capture)
+        logger.setLevel(saved[0])
+        logger.propagate = saved[1]
+
+
+# ---- pool workers: die with the driver, show what they do ----------------------------------------------
+
+_PR_SET_NAME, _PR_SET_PDEATHSIG = 15, 1
+
+
+def _prctl(option: int, arg: object) -> None:
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(option, arg, 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: the watchdog thread still ends orphans
+        pass
+
+
+def _set_name(name: str) -> None:
+    """The worker's process name (``ps -o comm``): ``sp-unit`` while it runs a unit, ``sp-idle`` between."""
+    if _in_pool:
+        _prctl(_PR_SET_NAME, ctypes.c_char_p(name.encode()[:15]))
+
+
+def init_pool_worker(driver_pid: int) -> None:
+    """Pool worker start-up: a worker must not outlive the driver (a SIGKILLed driver leaves no worker
+    writing into a run directory whose lock is free again), so the kernel kills it with its parent (the
+    forkserver, which exits with the driver) and a thread checks the driver itself every half second."""
+    global _in_pool
+    _in_pool = True
+    import signal
+
+    _prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    _set_name("sp-idle")
+
+    def watch() -> None:
+        while True:
+            time.sleep(0.5)
+            try:
+                os.kill(driver_pid, 0)
+            except ProcessLookupError:
+                os._exit(1)
+            except PermissionError:
+                pass
+
+    threading.Thread(target=watch, name="driver-watch", daemon=True).start()

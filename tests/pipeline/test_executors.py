@@ -1,0 +1,175 @@
+"""Executors: `annotate` on a process pool (--jobs 2) and on a local Ray instance (2 CPUs, loopback) gives the
+manifests and exported files of a sequential run, also when a worker is SIGKILLed mid-unit (retried) and when
+the driver is SIGKILLed mid-run (the rerun skips what finished); the run-directory lock still holds.
+
+Every run is a subprocess with one BLAS/OpenMP thread, so the runs being compared have the same numerics."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pyarrow as pa
+import pytest
+
+from pipeline.lock import RunDirLock
+from stages.synth import family_config, write_sequence
+
+from .helpers import cli, cli_subprocess, manifest_tables
+
+HAS_RAY = importlib.util.find_spec("ray") is not None
+needs_ray = pytest.mark.skipif(not HAS_RAY, reason="Ray is not installed (pip install 'syncpose[ray]'); "
+                                                   "the Ray executor tests need a local Ray instance")
+THREADS = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def _comparable(tables: dict[str, pa.Table]) -> dict[str, pa.Table]:
+    """Drop what legitimately differs between two runs: run times and the absolute store folder."""
+    return {name: t.drop_columns([c for c in ("runtime_s", "store", "trajectory") if c in t.column_names])
+            for name, t in tables.items()}
+
+
+def _exports(run: Path) -> dict[str, bytes]:
+    """Every exported file but the run-time ones (ETH3D's <seq>_runtime.txt holds a measured time)."""
+    return {p.relative_to(run).as_posix(): p.read_bytes() for p in sorted((run / "exports").rglob("*"))
+            if p.is_file() and not p.name.endswith("_runtime.txt")}
+
+
+def _annotate(root: Path, run: Path, *extra: str, env: dict[str, str] | None = None):  # noqa: ANN202
+    return cli_subprocess("annotate", "--dataset", "folder", "--root", root, "--run-dir", run, "--formats", "tum,colmap",
+                          *extra, env={**THREADS, **(env or {})}, timeout=300)
+
+
+def _assert_same(run: Path, reference: tuple[dict[str, pa.Table], dict[str, bytes]]) -> None:
+    tables, exports = reference
+    got = _comparable(manifest_tables(run))
+    assert sorted(got) == sorted(tables)
+    for name, table in tables.items():
+        assert got[name].equals(table), name
+    assert _exports(run) == exports
+    assert not list(run.rglob(".*.tmp"))
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("executors") / "data"
+    for k, name in enumerate(("easy_a", "easy_b")):
+        write_sequence(root / name, family_config("easy", num_frames=8, width=160, height=120), 7 + k)
+    return root
+
+
+@pytest.fixture(scope="module")
+def reference(root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, pa.Table], dict[str, bytes]]:
+    run = tmp_path_factory.mktemp("executors_ref") / "run"
+    done = _annotate(root, run)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return _comparable(manifest_tables(run)), _exports(run)
+
+
+class _KillOnce:
+    """Watches /proc and SIGKILLs the first process ``match(pid)`` picks (a worker busy with a unit)."""
+
+    def __init__(self, match: Callable[[int], bool]) -> None:
+        self.match, self.killed, self._stop = match, None, threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+
+    def _watch(self) -> None:
+        while not self._stop.is_set() and self.killed is None:
+            for entry in os.listdir("/proc"):
+                if entry.isdigit() and int(entry) != os.getpid():
+                    try:
+                        if self.match(int(entry)):
+                            os.kill(int(entry), signal.SIGKILL)
+                            self.killed = int(entry)
+                            return
+                    except (OSError, ValueError):
+                        continue
+            time.sleep(0.02)
+
+    def __enter__(self) -> _KillOnce:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def _comm(pid: int) -> str:
+    return Path(f"/proc/{pid}/comm").read_text().strip()
+
+
+def _cmdline(pid: int) -> str:
+    return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+
+
+def test_jobs_2_equals_sequential_and_worker_logs_reach_the_run_log(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001
+    run = tmp_path / "run"
+    done = _annotate(root, run, "--jobs", "2")
+    assert done.returncode == 0, done.stderr[-3000:]
+    _assert_same(run, reference)
+    log_text = "".join(p.read_text() for p in (run / "logs").glob("*.log"))
+    assert "executor: local process pool, 2 jobs" in log_text
+    assert "[features/rootsift-pass0/easy_a @ " in log_text  # a worker's own log line, tagged with the unit
+
+
+def test_a_pool_worker_killed_mid_unit_is_retried(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001
+    run = tmp_path / "run"
+    with _KillOnce(lambda pid: _comm(pid) == "sp-unit") as killer:  # pool workers name themselves while busy
+        done = _annotate(root, run, "--jobs", "2")
+    assert killer.killed is not None, "no pool worker was seen running a unit"
+    assert done.returncode == 0, done.stderr[-3000:]
+    _assert_same(run, reference)
+
+
+def test_the_run_directory_lock_still_refuses_a_second_writer(root: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    other = RunDirLock(run)
+    other.acquire()  # another command writing to the run directory
+    try:
+        code, out = cli("ingest", "--dataset", "folder", "--root", root, "--run-dir", run, "--jobs", "2")
+    finally:
+        other.release()
+    assert code == 2 and "another syncpose command" in out
+    assert not (run / "manifests").exists()
+
+
+def test_ray_missing_or_bad_options_are_clear_errors(root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import pipeline.executors as executors
+
+    monkeypatch.setattr(executors, "ray_available", lambda: False)
+    code, out = cli("ingest", "--dataset", "folder", "--root", root, "--run-dir", tmp_path / "run", "--executor", "ray")
+    assert code == 2 and "pip install 'syncpose[ray]'" in out
+    code, out = cli("ingest", "--dataset", "folder", "--root", root, "--run-dir", tmp_path / "run2",
+                    "--ray-address", "auto")
+    assert code == 2 and "--ray-address goes with --executor ray" in out
+
+
+@needs_ray
+def test_ray_equals_local_when_a_worker_is_killed_mid_unit(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001
+    """Ray names a busy worker ``ray::execute_unit``: SIGKILL it, the task is retried, the result is the same."""
+    run = tmp_path / "run"
+    with _KillOnce(lambda pid: _cmdline(pid).startswith("ray::execute_unit")) as killer:
+        done = _annotate(root, run, "--executor", "ray", "--jobs", "2")
+    assert killer.killed is not None, "no Ray worker was seen running a unit"
+    assert done.returncode == 0, done.stderr[-3000:]
+    _assert_same(run, reference)
+    assert "started a local Ray instance: CPU 2" in done.stderr
+
+
+@needs_ray
+def test_ray_driver_killed_mid_run_then_rerun_skips_finished_units(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001
+    run = tmp_path / "run"
+    # after-work@5: ingest 2 and features 2 recorded, the first match unit returned but not recorded.
+    killed = _annotate(root, run, "--executor", "ray", "--jobs", "2", env={"SYNCPOSE_FAULT": "after-work@5"})
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
+    resumed = _annotate(root, run, "--executor", "ray", "--jobs", "2")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    for unit in ("ingest/easy_a", "ingest/easy_b", "features/rootsift-pass0/easy_a", "features/rootsift-pass0/easy_b"):
+        assert f"Skipping {unit}: nothing changed" in resumed.stderr
+    _assert_same(run, reference)
