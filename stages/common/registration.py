@@ -28,7 +28,7 @@ class RegistrationConfig:
 
     ratio: float = 0.85
     mutual: bool = True
-    top_k: int = 800
+    top_k: int = 500
     hypotheses: int = 128
     second_round_hypotheses: int = 128
     inlier_scale_m: float = 0.05

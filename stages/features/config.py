@@ -21,7 +21,7 @@ class FeatureConfig:
     """
 
     backend: str = "rootsift"
-    max_keypoints: int = 1500
+    max_keypoints: int = 1000
     min_keypoints: int = 500
     contrast_threshold: float = 0.04
     threshold_steps: int = 4
