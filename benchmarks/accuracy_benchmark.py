@@ -1,6 +1,6 @@
 """Estimator accuracy on the synthetic difficulty suite, sparse keyframes and the real TUM sample.
 
-Renders one sequence per family (seeds disjoint from the tests'), a sparse-keyframe variant of two of them
+Renders one sequence per family (seeds disjoint from the tests'), a sparse-keyframe variant of three of them
 (the same camera path sampled at 1/8 of the frame rate: every 8th frame, wide baselines), runs
 ``syncpose annotate`` on them and on ``../shared/data/tum_fr1_rpy_head``, and prints per sequence: SE(3)
 and Sim(3) ATE, rotation error, the trivial reference, success, the estimator's own likely-failed flag
@@ -32,7 +32,8 @@ def render_suite(root: Path, frames: int, width: int, height: int, families: lis
     for k, family in enumerate(families):
         n = frames * 3 if family == "long_loop" else frames
         write_sequence(root / family, family_config(family, num_frames=n, width=width, height=height), SEED + k)
-    for k, family in enumerate(("easy", "low_texture")):
+    # Every 8th frame (the same path at 1/8 of the frame rate): wide baselines; fast motion is meant to be hard.
+    for k, family in enumerate(("easy", "low_texture", "fast_motion")):
         if family in families:
             conf = family_config(family, num_frames=frames, width=width, height=height, fps=30.0 / 8)
             write_sequence(root / f"sparse_{family}", conf, SEED + 100 + k)

@@ -165,6 +165,31 @@ QUALITY = pa.schema(
     ]
 )
 
+CHECKPOINTS = pa.schema(
+    [
+        pa.field("label", pa.string(), nullable=False),  # e.g. "train" or "syncmatch-pass1" (fine-tuned for pass 1)
+        pa.field("path", pa.string(), nullable=False),  # the backbone checkpoint file (syncmatch.load_checkpoint)
+        pa.field("sha256", pa.string(), nullable=False),  # of that file
+        pa.field("parent", pa.string(), nullable=False),  # checkpoint it was trained from, or "random"
+        pa.field("parent_sha256", pa.string()),  # null for "random"
+        pa.field("steps", pa.int32(), nullable=False),  # optimizer steps taken
+        pa.field("data_fingerprint", pa.string(), nullable=False),  # of the frames it drew clips from
+        pa.field("sequences", pa.list_(pa.string()), nullable=False),
+        pa.field("num_frames", pa.int64(), nullable=False),  # frames available to the clip sampler
+        pa.field("final_loss", pa.float64()),  # mean training loss of the last (up to) 10 steps
+        pa.field("heldout_loss", pa.float64()),  # loss on held-aside clips at the end; null if none
+        pa.field("height", pa.int32(), nullable=False),  # training resolution
+        pa.field("width", pa.int32(), nullable=False),
+        pa.field("views", pa.int32(), nullable=False),
+        pa.field("batch", pa.int32(), nullable=False),
+        pa.field("lr", pa.float64(), nullable=False),
+        pa.field("seed", pa.int64(), nullable=False),
+        pa.field("device", pa.string(), nullable=False),
+        pa.field("train_seconds", pa.float64(), nullable=False),  # wall time of the steps, all sessions
+        pa.field("created_at", pa.string(), nullable=False),  # UTC, ISO 8601
+    ]
+)
+
 #: Every manifest kind by name. Later stages register theirs with :func:`register_schema`.
 SCHEMAS: dict[str, pa.Schema] = {
     "sequences": SEQUENCES,
@@ -174,6 +199,7 @@ SCHEMAS: dict[str, pa.Schema] = {
     "features": FEATURES,
     "pairs": PAIRS,
     "quality": QUALITY,
+    "checkpoints": CHECKPOINTS,
 }
 
 

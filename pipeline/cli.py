@@ -17,6 +17,7 @@ from manifests import ManifestError, read_manifest
 from manifests.io import storage_error
 from stages.common import InputError
 from stages.export import ExportFormat
+from stages.features.learned import RANDOM_INIT
 from stages.ingest import DownloadConfig, DownloadError, download_eth3d
 
 from . import __version__
@@ -32,6 +33,8 @@ from .state import StateStore
 from .status import status_table
 from .steps import EvaluateStep, ExportStep, IngestStep
 from .steps.baseline_step import BaselineStep
+from .steps.finetune_step import FinetuneStep, pass_context
+from .train_cli import register as register_train
 from .steps.estimate_steps import ESTIMATOR_STAGES, estimate_label, estimator_steps
 from .steps.sources import GT, pose_labels, resolve_source
 
@@ -53,6 +56,7 @@ class StageName(str, enum.Enum):
     match = "match"
     sync = "sync"
     refine = "refine"
+    finetune = "finetune"
     export = "export"
     evaluate = "evaluate"
 
@@ -97,7 +101,7 @@ FormatOpt = Annotated[ExportFormat, typer.Option("--format", "-f", help="Export 
 SourceOpt = Annotated[Source, typer.Option("--source", help="Estimated poses of this run, or the dataset's ground truth.")]
 BackendOpt = Annotated[Optional[Backend], typer.Option("--backend", help="Feature backend of the estimator (default: the run's saved setting, else rootsift).")]
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override an estimator setting, e.g. --set match.candidates.window=6 --set refine.method=none (saved with the run).")]
-CheckpointOpt = Annotated[Optional[Path], typer.Option("--checkpoint", help="Backbone checkpoint for --backend syncmatch (default: random initialisation).")]
+CheckpointOpt = Annotated[Optional[str], typer.Option("--checkpoint", help="Backbone checkpoint for --backend syncmatch (default: the shipped checkpoints/syncmatch_synth_v1.pt; 'random' for a seeded random initialisation).")]
 PosesOpt = Annotated[Optional[str], typer.Option("--poses", help="Poses label '<method>-pass<k>' (default: the newest in the run).")]
 ExecutorOpt = Annotated[ExecutorKind, typer.Option("--executor", help="Where units run: 'local' (this machine; see --jobs) or 'ray' (a Ray cluster, or a local Ray instance; needs pip install syncpose[ray]).")]
 JobsOpt = Annotated[int, typer.Option("--jobs", "-j", min=1, help="Units at a time: a local process pool of N workers (--executor local), or the CPUs of the local Ray instance (--executor ray; default all).")]
@@ -392,7 +396,7 @@ def status(run_dir: RunDirOpt = None, dataset: DatasetOpt = None, verbose: Verbo
     print_result(status_table(RunContext(config)))
 
 
-def _apply_estimator_options(config: RunConfig, backend: Backend | None, checkpoint: Path | None,
+def _apply_estimator_options(config: RunConfig, backend: Backend | None, checkpoint: str | None,
                              settings: list[str] | None = None) -> None:
     for item in settings or []:
         try:
@@ -401,10 +405,12 @@ def _apply_estimator_options(config: RunConfig, backend: Backend | None, checkpo
             raise _fail(f"--set {item}: {exc}") from exc
     if backend is not None:
         config.estimate.features.backend = backend.value
-    if checkpoint is not None:
-        if not checkpoint.is_file():
-            raise _fail(f"{checkpoint}: --checkpoint is not a file")
-        config.estimate.features.checkpoint = str(checkpoint.resolve())
+    if checkpoint == RANDOM_INIT:
+        config.estimate.features.checkpoint = RANDOM_INIT
+    elif checkpoint is not None:
+        if not Path(checkpoint).is_file():
+            raise _fail(f"{checkpoint}: --checkpoint is not a file (or pass 'random')")
+        config.estimate.features.checkpoint = str(Path(checkpoint).resolve())
 
 
 def _estimate(ctx: RunContext, chosen: list[str], force: bool, dry_run: bool, pass_: int = 0,
@@ -427,6 +433,7 @@ def annotate(
     backend: BackendOpt = None, checkpoint: CheckpointOpt = None, settings: SetOpt = None,
     method: Annotated[Method, typer.Option("--method", help="syncpose (the estimator stages) or a baseline: colmap, glomap, open3d, orbslam3 (needs pip install syncpose[orbslam3]).")] = Method.syncpose,
     orb_vocabulary: Annotated[Optional[Path], typer.Option("--orb-vocabulary", help="ORBvoc.txt for --method orbslam3 (default: one built from the dataset's own frames).")] = None,
+    no_finetune: Annotated[bool, typer.Option("--no-finetune", help="With --backend syncmatch: skip fine-tuning and pass 1.")] = False,
     force: ForceOpt = False, dry_run: DryRunOpt = False, seed: SeedOpt = 0, base_url: BaseUrlOpt = None,
     verify_images: VerifyOpt = None, verbose: VerboseOpt = False, executor: ExecutorOpt = ExecutorKind.local,
     jobs: JobsOpt = 1, ray_address: RayAddressOpt = None, retries: RetriesOpt = 3,
@@ -449,9 +456,25 @@ def annotate(
                               on_planned=config.save, executor=_executor(executor, jobs, ray_address, retries)))
     elif not dry_run:
         config.save()
+    run_labels: list[str] = []
     if method is Method.syncpose:
-        reports.extend(_estimate(ctx, chosen, force, dry_run, executor=_executor(executor, jobs, ray_address, retries)))
-        label = estimate_label(config.estimate.features.backend, 0)
+        units_on = _executor(executor, jobs, ray_address, retries)
+        reports.extend(_estimate(ctx, chosen, force, dry_run, executor=units_on))
+        backend_name = config.estimate.features.backend
+        run_labels = [estimate_label(backend_name, 0)]
+        if backend_name == Backend.syncmatch.value and not no_finetune:
+            # Pass 0 -> fine-tune the features on this dataset's own videos (no labels) -> pass 1.
+            if "finetune" in chosen:
+                reports.append(_guard(run_stage, FinetuneStep(ctx, 0), ctx.layout, force=force, dry_run=dry_run))
+            try:
+                ctx1 = pass_context(ctx, 1)
+            except InputError as exc:
+                log.error("Skipping pass 1: %s", exc)
+                ctx1 = None
+            if ctx1 is not None and (dry_run or Path(str(ctx1.config.estimate.features.checkpoint)).is_file()):
+                reports.extend(_estimate(ctx1, chosen, force, dry_run, pass_=1, executor=units_on))
+                run_labels.append(estimate_label(backend_name, 1))
+        label = run_labels[-1]
     else:
         if orb_vocabulary is not None:
             config.baselines.orbslam3.vocabulary = str(orb_vocabulary.resolve())
@@ -462,12 +485,14 @@ def annotate(
             reports.append(_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run,
                                   executor=_executor(executor, jobs, ray_address, retries)))
         label = step.label
-    labels = [label] if label in pose_labels(ctx) else []
-    if not labels and any(s in chosen for s in ("export", "evaluate")):
+        run_labels = [label]
+    present = pose_labels(ctx)
+    labels = [name for name in run_labels if name in present]
+    if label not in present and any(s in chosen for s in ("export", "evaluate")):
         log.info("Skipping export and evaluate: no %s poses in %s", label, ctx.layout.manifests / "poses")
     for name in labels:
         pose_source = resolve_source(ctx, Source.poses.value, name)
-        if "export" in chosen:
+        if "export" in chosen and name == label:  # the last pass is exported; every pass is evaluated
             for fmt in export_formats:
                 reports.append(_guard(run_stage, ExportStep(ctx, fmt, pose_source), ctx.layout, force=force, dry_run=dry_run,
                                       executor=_executor(executor, jobs, ray_address, retries)))
@@ -519,6 +544,7 @@ def _stage_command(stage: str):  # noqa: ANN202 - builds one typer command per e
 
 for _stage in ESTIMATOR_STAGES:
     app.command(name=_stage)(_stage_command(_stage))
+register_train(app)
 
 
 @app.command()

@@ -24,6 +24,7 @@ from stages.match import MatchStageConfig
 from stages.refine.quality import QualityConfig
 from stages.refine.refine import RefineConfig
 from stages.sync import SyncStageConfig
+from stages.train import FinetuneConfig
 
 from .fingerprint import to_plain
 from .layout import RunLayout
@@ -79,6 +80,7 @@ class EstimateConfig:
     sync: SyncStageConfig = field(default_factory=SyncStageConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     quality: QualityConfig = field(default_factory=QualityConfig)
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
 
 
 @dataclass

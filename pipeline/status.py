@@ -35,8 +35,17 @@ def _step_for(ctx: RunContext, record: UnitRecord) -> Stage:
         from stages.baselines import BaselineConfig
 
         return BaselineStep(ctx, params["method"], BaselineConfig.from_dict(params["config"]))
+    if record.stage == "finetune":
+        from .steps.finetune_step import FinetuneStep
+
+        return FinetuneStep(ctx, int(params.get("pass", 0)))
     if record.stage in ESTIMATOR_STAGES:
-        step = next(s for s in estimator_steps(ctx, int(params.get("pass", 0))) if s.name == record.stage)
+        pass_ = int(params.get("pass", 0))
+        if pass_ > 0:
+            from .steps.finetune_step import pass_context
+
+            ctx = pass_context(ctx, pass_)
+        step = next(s for s in estimator_steps(ctx, pass_) if s.name == record.stage)
         step.label = params.get("label", step.label)
         return step
     return IngestStep(ctx)
@@ -96,7 +105,7 @@ def status_table(ctx: RunContext) -> Table:
         sequences |= set(states.get("ingest", {}))
     else:
         sequences = {seq for col in states.values() for seq in col}
-    order = ["ingest", *ESTIMATOR_STAGES, "export", "evaluate"]
+    order = ["ingest", *ESTIMATOR_STAGES, "finetune", "export", "evaluate"]
     columns = sorted(states, key=lambda c: (order.index(c.split()[0]) if c.split()[0] in order else 9, c))
     table = Table(title=f"syncpose status: {ctx.layout.root} ({ctx.config.dataset})")
     table.add_column("sequence")

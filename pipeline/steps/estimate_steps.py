@@ -28,7 +28,7 @@ from stages.refine.refine import refine_sequence
 from stages.sync import synchronize_sequence
 
 from ..context import RunContext, manifest_fingerprint
-from ..fingerprint import fingerprint
+from ..fingerprint import files_fingerprint, fingerprint
 from ..runner import Resources, Stage, Unit, UnitResult, unplannable_unit
 from ..state import FAILED, StateStore
 
@@ -110,6 +110,11 @@ class FeaturesStep(EstimatorStep):
     def unit(self, sequence: str) -> Unit:
         layout = self.ctx.layout
         inputs = {"frames": manifest_fingerprint(layout.frames(sequence))}
+        if self.conf.features.backend == "syncmatch":  # new weights in the same file must redo the features
+            from stages.features.learned import resolve_checkpoint
+
+            path = resolve_checkpoint(self.conf.features.checkpoint)
+            inputs["checkpoint"] = files_fingerprint([path]) if path is not None else "random"
 
         def work(fp: str) -> UnitResult:
             start = time.perf_counter()
