@@ -18,6 +18,14 @@ from .bundle import lift
 from .tracks import Tracks
 
 
+def _observations_by_track(held: Tracks, pixels: Callable[[np.ndarray, np.ndarray], np.ndarray]
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Observations sorted by (track, frame) -> (order [O], frame [O] int64, track [O], pixels [O x 2])."""
+    sort = np.lexsort((held.frame, held.track))
+    uv = np.asarray(pixels(held.frame[sort], held.keypoint[sort]), dtype=np.float64)
+    return sort, held.frame[sort].astype(np.int64), held.track[sort], uv
+
+
 def split_holdout(tracks: Tracks, fraction: float = 0.15, seed: int = 0) -> tuple[Tracks, Tracks]:
     """Hold aside round(fraction * T) whole tracks, chosen at random (seeded); at least one when
     fraction > 0 and there are two or more tracks.
@@ -62,9 +70,7 @@ def holdout_error(
     intrinsics = np.asarray(intrinsics, dtype=np.float64)
     if len(held) == 0:
         return float("nan")
-    sort = np.lexsort((held.frame, held.track))
-    frame, track = held.frame[sort].astype(np.int64), held.track[sort]
-    uv = np.asarray(pixels(held.frame[sort], held.keypoint[sort]), dtype=np.float64)
+    sort, frame, track, uv = _observations_by_track(held, pixels)
     z = np.asarray(depths(held.frame[sort], held.keypoint[sort]), dtype=np.float64)
     z = np.where(np.isfinite(z) & (z > 0), z, 0.0)
 
@@ -112,9 +118,7 @@ def holdout_triangulation_error(
     intrinsics = np.asarray(intrinsics, dtype=np.float64)
     if len(held) == 0:
         return float("nan")
-    sort = np.lexsort((held.frame, held.track))
-    frame, track = held.frame[sort].astype(np.int64), held.track[sort]
-    uv = np.asarray(pixels(held.frame[sort], held.keypoint[sort]), dtype=np.float64)
+    _, frame, track, uv = _observations_by_track(held, pixels)
     starts = np.flatnonzero(np.r_[True, track[1:] != track[:-1]])
     lengths = np.diff(np.r_[starts, len(track)])
     cam_from_world = np.linalg.inv(world_from_cam)
