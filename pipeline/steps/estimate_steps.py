@@ -74,8 +74,6 @@ class EstimatorStep(Stage):
                     continue
             try:
                 units.append(self.unit(sequence))
-            except (OSError, ValueError) as exc:  # ManifestError and InputError are ValueError/Exception kinds
-                units.append(unplannable_unit(self.name, sequence, exc, self.qualifier, self.params))
             except Exception as exc:  # noqa: BLE001 - an unreadable input fails its sequence only
                 units.append(unplannable_unit(self.name, sequence, exc, self.qualifier, self.params))
         return units

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .trajectory import Trajectory, interpolate_trajectory
+
 RIGID_TOLERANCE = 1e-5
 
 
@@ -41,3 +43,14 @@ def pose_rows(sequence: str, frame_index: np.ndarray, timestamps: np.ndarray, wo
     return [{"sequence": sequence, "frame_index": int(f), "timestamp": float(t), "world_from_cam": p.reshape(16).tolist(),
              "method": method, "pass": pass_, "confidence": float(c), "pose_kind": k}
             for f, t, p, c, k in zip(frame_index, timestamps, world_from_cam, confidence, pose_kind)]
+
+
+def interpolate_missing(world_from_cam: np.ndarray, timestamps: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Poses [N x 4 x 4] with every frame not ``known`` [N] bool interpolated in time between the known
+    ones (slerp + linear, held past the ends). Needs at least one known frame."""
+    out = np.array(world_from_cam, dtype=np.float64)
+    missing = np.flatnonzero(~known)
+    if len(missing):
+        ts = np.asarray(timestamps, dtype=np.float64)
+        out[missing], _ = interpolate_trajectory(Trajectory(ts[known], out[known]), ts[missing], hold_ends=True)
+    return out

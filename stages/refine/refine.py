@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stages.common import Trajectory, interpolate_trajectory
 from stages.common.feature_store import FeatureStore
+from stages.common.poses import interpolate_missing
 
 from .bundle import BundleConfig, bundle_adjust
 from .holdout import holdout_error, holdout_triangulation_error, split_holdout
@@ -87,14 +87,11 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
     fixed[int(np.flatnonzero(registered)[0])] = True  # the first registered frame holds the gauge
     before = score(world_from_cam)
     result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=config.bundle)
-    refined = result.world_from_cam.copy()
+    refined = result.world_from_cam
     if not np.isfinite(refined[registered]).all():
         log.warning("bundle adjustment produced non-finite poses; kept the synchronized ones")
         return RefineOutcome(world_from_cam, "none", None, before, None)
-    missing = np.flatnonzero(~registered)
-    if len(missing):
-        traj = Trajectory(np.asarray(timestamps, np.float64)[registered], refined[registered])
-        refined[missing], _ = interpolate_trajectory(traj, np.asarray(timestamps, np.float64)[missing], hold_ends=True)
+    refined = interpolate_missing(refined, timestamps, registered)
     after = score(refined)
     used = ~np.isnan(before) | ~np.isnan(after)
     keep = bool(used.any()) and bool(np.all(after[used] < before[used] * (1.0 - config.min_gain)))

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from stages.common import Trajectory, interpolate_trajectory
 from stages.common.feature_store import FeatureStore
+from stages.common.poses import interpolate_missing
 from stages.common.registration import PairRegistration, RegistrationConfig, register_pairs
 import syncmatch
 
@@ -300,15 +300,7 @@ def fill_unregistered(solution: Solution, timestamps: np.ndarray) -> tuple[np.nd
     (held past the ends); with nothing registered, every frame sits at the identity (and is counted)."""
     n = len(timestamps)
     reg = solution.registered
-    poses = solution.world_from_cam.copy()
-    kind = ["bridged" if b else "registered" for b in solution.bridged]
     if reg.sum() == 0:
         return np.repeat(np.eye(4)[None], n, axis=0), ["interpolated"] * n
-    missing = np.flatnonzero(~reg)
-    if len(missing):
-        traj = Trajectory(np.asarray(timestamps, dtype=np.float64)[reg], poses[reg])
-        filled, _ = interpolate_trajectory(traj, np.asarray(timestamps, dtype=np.float64)[missing], hold_ends=True)
-        poses[missing] = filled
-        for m in missing:
-            kind[m] = "interpolated"
-    return poses, kind
+    kind = ["interpolated" if not r else "bridged" if b else "registered" for r, b in zip(reg, solution.bridged)]
+    return interpolate_missing(solution.world_from_cam, timestamps, reg), kind
