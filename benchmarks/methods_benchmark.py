@@ -14,6 +14,7 @@ Writes (default ``<run-dir>/reports/methods/``):
   methods_cumulative.png  fraction of sequences below each SE(3) ATE, one line per method
 
 Usage: python benchmarks/methods_benchmark.py --run-dir runs/demo [--methods syncpose,colmap,glomap,orbslam3,open3d]
+       [--executor local|ray] [--jobs N]
        [--time-limit 3600] [--threads N] [--orb-vocabulary ORBvoc.txt] [--out DIR] [--force]
 """
 
@@ -42,6 +43,7 @@ from pipeline.config import RunConfig  # noqa: E402
 from pipeline.context import RunContext  # noqa: E402
 from pipeline.lock import RunDirBusy, RunDirLock  # noqa: E402
 from pipeline.logs import setup_logging  # noqa: E402
+from pipeline.executors import Executor, ExecutorKind, ExecutorUnavailable, make_executor  # noqa: E402
 from pipeline.runner import run_stage  # noqa: E402
 from pipeline.steps import BaselineStep, EvaluateStep  # noqa: E402
 from pipeline.steps.baseline_step import read_run_record  # noqa: E402
@@ -266,8 +268,9 @@ def _write_parquet(rows: list[dict[str, Any]], schema: pa.Schema, path: Path) ->
 
 
 def run_benchmark(run_dir: Path, methods: list[str], config: BaselineConfig, out: Path | None = None,
-                  force: bool = False) -> dict[str, Any]:
-    """Run, evaluate and gather; returns {"rows", "totals", "skipped", "outputs"} (see the module docstring)."""
+                  force: bool = False, executor: Executor | None = None) -> dict[str, Any]:
+    """Run, evaluate and gather; returns {"rows", "totals", "skipped", "outputs"} (see the module docstring).
+    ``executor`` runs the units (default: one after another in this process)."""
     ctx = RunContext(RunConfig.load(run_dir))
     layout = ctx.layout
     out = Path(out) if out is not None else layout.root / "reports" / "methods"
@@ -280,8 +283,8 @@ def run_benchmark(run_dir: Path, methods: list[str], config: BaselineConfig, out
             log.warning("%s: %s", plan.method, plan.skipped)
             continue
         if plan.method != SYNCPOSE:
-            run_stage(BaselineStep(ctx, plan.method, config), layout, force=force)
-        run_stage(EvaluateStep(ctx, source=PoseSource(plan.label)), layout, force=force)
+            run_stage(BaselineStep(ctx, plan.method, config), layout, force=force, executor=executor)
+        run_stage(EvaluateStep(ctx, source=PoseSource(plan.label)), layout, force=force, executor=executor)
     frames_per_sequence = {s: read_manifest(layout.frames(s), "frames").num_rows for s in sequences}
     ran = [p for p in plans if not p.skipped]
     rows = [row for p in ran for row in collect_rows(ctx, p, sequences)]
@@ -327,6 +330,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, help="output folder (default <run-dir>/reports/methods)")
     parser.add_argument("--force", action="store_true", help="re-run units whose inputs did not change")
+    parser.add_argument("--executor", choices=[k.value for k in ExecutorKind], default="local",
+                        help="where units run: local (see --jobs) or ray")
+    parser.add_argument("--jobs", "-j", type=int, default=1, help="units at a time (a local process pool when > 1)")
+    parser.add_argument("--ray-address", help="join this Ray cluster (auto|HOST:PORT) with --executor ray")
+    parser.add_argument("--retries", type=int, default=3, help="retries of a unit whose worker died")
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -341,7 +349,13 @@ def main(argv: list[str] | None = None) -> int:
         print(exc, file=sys.stderr)
         return 1
     try:
-        result = run_benchmark(args.run_dir, methods, config, args.out, args.force)
+        try:
+            executor = make_executor(args.executor, args.jobs, args.ray_address, args.retries)
+        except (ExecutorUnavailable, ValueError) as exc:
+            print(exc, file=sys.stderr)
+            return 2
+        with executor:
+            result = run_benchmark(args.run_dir, methods, config, args.out, args.force, executor)
     finally:
         lock.release()
     print(result["outputs"]["markdown"].read_text(encoding="utf-8"))

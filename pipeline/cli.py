@@ -28,6 +28,7 @@ from .layout import RunLayout, safe_name
 from .lock import RunDirBusy, RunDirLock
 from .logs import setup_logging
 from .output import print_result
+from .chain import run_chain
 from .runner import StageReport, remove_stale_temporaries, run_stage, unit_state
 from .state import StateStore
 from .status import status_table
@@ -415,12 +416,12 @@ def _apply_estimator_options(config: RunConfig, backend: Backend | None, checkpo
 
 def _estimate(ctx: RunContext, chosen: list[str], force: bool, dry_run: bool, pass_: int = 0,
               executor: Executor | None = None) -> list[StageReport]:
-    """Run the chosen estimator stages of one pass."""
-    reports = []
-    for step in estimator_steps(ctx, pass_):
-        if step.name in chosen:
-            reports.append(_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run, executor=executor))
-    return reports
+    """Run the chosen estimator stages of one pass, chained per sequence (a sequence's match starts when its
+    own features are done); a dry run plans stage by stage."""
+    steps = [step for step in estimator_steps(ctx, pass_) if step.name in chosen]
+    if len(steps) > 1 and not dry_run:
+        return _guard(run_chain, steps, ctx.layout, force=force, executor=executor)
+    return [_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run, executor=executor) for step in steps]
 
 
 @app.command()

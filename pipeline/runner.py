@@ -34,7 +34,6 @@ from typing import Any
 from manifests import ManifestError
 from manifests.io import StorageError, storage_error
 from stages.common import InputError
-from stages.common.progress import track
 
 from . import faults
 from .fingerprint import to_plain
@@ -112,6 +111,11 @@ class Stage(ABC):
     @abstractmethod
     def plan(self) -> list[Unit]:
         """The stage's units of work with their fingerprints."""
+
+    def plan_sequence(self, sequence: str) -> list[Unit]:
+        """The units of one sequence, planned after its upstream units finished (:mod:`pipeline.chain`).
+        Stages that can plan one sequence cheaply override this; the default filters the whole plan."""
+        return [u for u in self.plan() if u.sequence == sequence]
 
     def finish(self, report: StageReport) -> None:
         """Gather per-unit outputs into dataset-level manifests and reports."""
@@ -200,33 +204,39 @@ def run_stage(
         try:
             executor.run_units(stage, todo, store, report)
         finally:
-            _plan_order(report, units)
+            plan_order(report, units)
         faults.checkpoint("before-finish")
         stage.finish(report)
     except OSError as exc:  # StorageError included
-        error = _storage_fault(exc, layout.root)
-        if error is None:
-            raise
-        log.error("%s stopped: %s", stage.name, error)
-        removed = remove_stale_temporaries(layout.root)  # a stage's own half-written files, space back
-        if removed:
-            log.info("removed %d temporary files of the interrupted writes", removed)
-        log.info("%s before it stopped; finished units are kept, the rest run when the command runs again",
-                 report.line())
-        if error is exc:
-            raise
-        raise error from exc
+        stop_on_storage_fault(exc, [report], layout)
     log.info(report.line())
     return report
 
 
-def run_units_here(units: list[Unit], store: StateStore, report: StageReport, description: str) -> None:
-    """The sequential executor: each unit in this process, in plan order."""
-    for unit in track(units, description, total=len(units)):
-        _run_unit(unit, store, report)
+def stop_on_storage_fault(exc: OSError, reports: list[StageReport], layout: RunLayout) -> None:
+    """Re-raise ``exc`` (as a StorageError when only storage can cause it) after cleaning up: log what the
+    stages had done, remove the temporaries of the interrupted writes."""
+    error = _storage_fault(exc, layout.root)
+    if error is None:
+        raise exc
+    log.error("%s stopped: %s", reports[-1].stage if reports else "the command", error)
+    removed = remove_stale_temporaries(layout.root)  # a stage's own half-written files, space back
+    if removed:
+        log.info("removed %d temporary files of the interrupted writes", removed)
+    for report in reports:
+        log.info("%s before it stopped; finished units are kept, the rest run when the command runs again",
+                 report.line())
+    if error is exc:
+        raise exc
+    raise error from exc
 
 
-def _plan_order(report: StageReport, units: list[Unit]) -> None:
+def run_unit_here(unit: Unit, store: StateStore, report: StageReport) -> None:
+    """Run one unit in this process and record it (the sequential executor's step)."""
+    _run_unit(unit, store, report)
+
+
+def plan_order(report: StageReport, units: list[Unit]) -> None:
     """Units finish in any order on a pool: the report lists them in plan order, as a sequential run does."""
     order = {u.id: k for k, u in enumerate(units)}
     report.written.sort(key=lambda uid: order.get(uid, len(order)))

@@ -43,13 +43,50 @@ class ExecutorUnavailable(RuntimeError):
 
 
 class Executor(ABC):
-    """Runs the units the runner hands it; ``close`` releases processes or the Ray connection."""
+    """Runs the units the runner hands it; ``close`` releases processes or the Ray connection.
+
+    Units are handed over one at a time (``submit``) and come back one at a time (``wait_one``, which
+    records the unit through the runner's functions before returning it), so a driver can hand over a
+    sequence's next stage as soon as its previous unit is done (:mod:`pipeline.chain`). ``capacity`` is
+    how many units usefully run at once; ``abandon`` stops what is in flight (a storage fault, an interrupt).
+    """
 
     name = "executor"
 
+    @property
+    def capacity(self) -> int:
+        return 1
+
     @abstractmethod
+    def submit(self, stage: Stage, unit: Unit, store: StateStore, report: StageReport) -> None:
+        """Start ``unit`` of ``stage`` (or queue it); it is recorded into ``store`` and ``report``."""
+
+    @abstractmethod
+    def wait_one(self) -> tuple[Stage, Unit]:
+        """Block until a submitted unit has finished and been recorded (done or failed); return it.
+        Raises StorageError (stop the command) like the sequential runner."""
+
+    @abstractmethod
+    def in_flight(self) -> int:
+        """Units submitted and not yet returned by ``wait_one``."""
+
+    def abandon(self) -> None:
+        """Drop every unit in flight (their writes are atomic: leftovers are temporaries)."""
+
     def run_units(self, stage: Stage, units: list[Unit], store: StateStore, report: StageReport) -> None:
-        """Run ``units`` (none of them done) and record each through the runner's functions."""
+        """Run ``units`` (none of them done) of one stage and record each."""
+        from stages.common.progress import track
+
+        if not units:
+            return
+        for unit in units:
+            self.submit(stage, unit, store, report)
+        try:
+            for _ in track(range(len(units)), stage.name):
+                self.wait_one()
+        except BaseException:
+            self.abandon()
+            raise
 
     def close(self) -> None:
         """Release what the executor started (idempotent)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import deque
 from typing import TYPE_CHECKING
 
 from . import Executor
@@ -14,7 +15,21 @@ if TYPE_CHECKING:
 class LocalExecutor(Executor):
     name = "local"
 
-    def run_units(self, stage: Stage, units: list[Unit], store: StateStore, report: StageReport) -> None:
-        from ..runner import run_units_here
+    def __init__(self) -> None:
+        self._queue: deque[tuple[Stage, Unit, StateStore, StageReport]] = deque()
 
-        run_units_here(units, store, report, stage.name)
+    def submit(self, stage: Stage, unit: Unit, store: StateStore, report: StageReport) -> None:
+        self._queue.append((stage, unit, store, report))
+
+    def wait_one(self) -> tuple[Stage, Unit]:
+        from ..runner import run_unit_here
+
+        stage, unit, store, report = self._queue.popleft()
+        run_unit_here(unit, store, report)
+        return stage, unit
+
+    def in_flight(self) -> int:
+        return len(self._queue)
+
+    def abandon(self) -> None:
+        self._queue.clear()

@@ -7,20 +7,19 @@ unit's id with the stage as picklable data (:class:`~pipeline.executors.spec.Sta
 the stage once per process, and runs the unit; the driver records it. The same path serves Ray, so one
 mechanism is tested by both.
 
-A worker that dies (SIGKILL, OOM) breaks the whole pool in ``concurrent.futures``: every unit in flight
-then is resubmitted to a fresh pool, up to ``retries`` more times, and recorded as failed after that.
+A worker that dies (SIGKILL, OOM) breaks the whole pool in ``concurrent.futures``: once every unit that
+was in flight in it has come back broken, a fresh pool takes them again (each up to ``retries`` more
+times, recorded as failed after that) together with the units submitted meanwhile.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
-from collections.abc import Iterator
+from dataclasses import dataclass
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import TYPE_CHECKING
-
-from stages.common.progress import track
 
 from .. import faults
 from . import Executor
@@ -33,6 +32,16 @@ if TYPE_CHECKING:
     from ..state import StateStore
 
 
+@dataclass
+class _Job:
+    stage: Stage
+    spec: StageSpec
+    unit: Unit
+    store: StateStore
+    report: StageReport
+    attempts: int = 0
+
+
 class ProcessPool(Executor):
     name = "local"
 
@@ -40,6 +49,14 @@ class ProcessPool(Executor):
         self.jobs = jobs
         self.retries = retries
         self._pool: ProcessPoolExecutor | None = None
+        self._futures: dict[Future, _Job] = {}
+        self._waiting: list[_Job] = []  # for the next pool, while the current one is broken
+        self._broken = ""
+        self._specs: dict[int, tuple[Stage, StageSpec]] = {}
+
+    @property
+    def capacity(self) -> int:
+        return self.jobs
 
     def describe(self) -> str:
         return f"local process pool, {self.jobs} jobs"
@@ -71,53 +88,71 @@ class ProcessPool(Executor):
             self._pool.shutdown(wait=True)
             self._pool = None
 
-    def run_units(self, stage: Stage, units: list[Unit], store: StateStore, report: StageReport) -> None:
-        if not units:
-            return
-        spec = StageSpec.of(stage)
-        results = self._results(spec, units)
-        try:
-            for unit, outcome, why, attempts in track(results, stage.name, total=len(units)):
-                if outcome is None:
-                    record_lost(unit, store, report, why, attempts)
-                else:
-                    record_outcome(unit, outcome, store, report)
-        except BaseException:
-            results.close()
-            self._discard_pool()  # a storage fault or an interrupt: nothing more runs
-            raise
+    def _spec(self, stage: Stage) -> StageSpec:
+        cached = self._specs.get(id(stage))
+        if cached is None or cached[0] is not stage:
+            cached = (stage, StageSpec.of(stage))
+            self._specs[id(stage)] = cached
+        return cached[1]
 
-    def _results(self, spec: StageSpec, units: list[Unit]) -> Iterator[tuple[Unit, UnitOutcome | None, str, int]]:
-        """(unit, outcome) as units finish; (unit, None, why, attempts) for one whose worker died too often."""
-        attempts = {u.id: 0 for u in units}
-        queue = list(units)
-        first = True
-        while queue:
-            pool = self._get_pool()
-            futures: dict[Future, Unit] = {}
-            for unit in queue:
-                if first:
-                    faults.checkpoint("before-work")
-                attempts[unit.id] += 1
-                futures[pool.submit(execute_unit, spec, unit.id, unit.fingerprint)] = unit
-            first, queue, broken = False, [], ""
-            pending = set(futures)
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for future in done:
-                    unit = futures[future]
-                    try:
-                        outcome = future.result()
-                    except BrokenProcessPool as exc:
-                        broken = str(exc) or "a worker process died"
-                        if attempts[unit.id] > self.retries:
-                            yield unit, None, broken, attempts[unit.id]
-                        else:
-                            queue.append(unit)
-                        continue
-                    except Exception as exc:  # noqa: BLE001 - e.g. a result that could not be sent back
-                        outcome = UnitOutcome(unit.id, FAILED, 0.0, error=f"{type(exc).__name__}: {exc}")
-                    yield unit, outcome, "", attempts[unit.id]
-            if broken:
-                self._discard_pool()
-                queue.sort(key=lambda u: units.index(u))
+    def _start(self, job: _Job) -> None:
+        job.attempts += 1
+        future = self._get_pool().submit(execute_unit, job.spec, job.unit.id, job.unit.fingerprint, job.unit.sequence)
+        self._futures[future] = job
+
+    def submit(self, stage: Stage, unit: Unit, store: StateStore, report: StageReport) -> None:
+        job = _Job(stage, self._spec(stage), unit, store, report)
+        faults.checkpoint("before-work")
+        if self._broken:
+            self._waiting.append(job)
+            return
+        try:
+            self._start(job)
+        except BrokenProcessPool as exc:  # a worker died since the last wait: the pool takes nothing now
+            job.attempts -= 1
+            self._broken = str(exc) or "a worker process died"
+            self._waiting.append(job)
+
+    def in_flight(self) -> int:
+        return len(self._futures) + len(self._waiting)
+
+    def abandon(self) -> None:
+        self._futures.clear()
+        self._waiting.clear()
+        self._broken = ""
+        self._discard_pool()
+
+    def _restart_if_broken(self) -> None:
+        """Once the broken pool has nothing more to return, a fresh one takes the waiting units."""
+        if self._broken and not self._futures:
+            self._discard_pool()
+            self._broken = ""
+            waiting, self._waiting = self._waiting, []
+            for job in waiting:
+                self._start(job)
+
+    def wait_one(self) -> tuple[Stage, Unit]:
+        try:
+            while True:
+                self._restart_if_broken()
+                if not self._futures:
+                    raise RuntimeError("wait_one with no unit in flight")
+                done, _ = wait(list(self._futures), return_when=FIRST_COMPLETED)
+                future = min(done, key=lambda f: f"{self._futures[f].unit.id}")
+                job = self._futures.pop(future)
+                try:
+                    outcome = future.result()
+                except BrokenProcessPool as exc:
+                    self._broken = str(exc) or "a worker process died"
+                    if job.attempts > self.retries:
+                        record_lost(job.unit, job.store, job.report, self._broken, job.attempts)
+                        return job.stage, job.unit
+                    self._waiting.append(job)
+                    continue
+                except Exception as exc:  # noqa: BLE001 - e.g. a result that could not be sent back
+                    outcome = UnitOutcome(job.unit.id, FAILED, 0.0, error=f"{type(exc).__name__}: {exc}")
+                record_outcome(job.unit, outcome, job.store, job.report)
+                return job.stage, job.unit
+        except BaseException:
+            self.abandon()  # a storage fault or an interrupt: nothing more runs
+            raise

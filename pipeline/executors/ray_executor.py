@@ -19,8 +19,6 @@ import logging
 import os
 from typing import TYPE_CHECKING, Any
 
-from stages.common.progress import track
-
 from .. import faults
 from . import RAY_INSTALL, Executor, ExecutorUnavailable
 from .remote import record_lost, record_outcome
@@ -54,6 +52,8 @@ class RayExecutor(Executor):
         self._ray: Any = None
         self._task: Any = None
         self._started = False
+        self._refs: dict[Any, tuple[Stage, Unit, StateStore, StageReport]] = {}
+        self._stages: dict[int, tuple[Stage, Any, Any]] = {}
 
     def describe(self) -> str:
         return f"ray at {self.address}" if self.address else f"ray, local instance ({self.num_cpus or 'all'} CPUs)"
@@ -80,6 +80,8 @@ class RayExecutor(Executor):
         if self._ray is not None and self._started:
             self._ray.shutdown()  # a local instance stops; on a cluster the driver disconnects
         self._ray, self._task, self._started = None, None, False
+        self._refs.clear()
+        self._stages.clear()
 
     def _gpus(self, ray: Any, stage: Stage) -> float:
         want = stage.resources().gpu
@@ -90,42 +92,54 @@ class RayExecutor(Executor):
             raise ExecutorUnavailable(f"stage {stage.name} requires a GPU and the Ray cluster has none")
         return 1.0 if have > 0 else 0.0
 
-    def run_units(self, stage: Stage, units: list[Unit], store: StateStore, report: StageReport) -> None:
-        if not units:
-            return
+    @property
+    def capacity(self) -> int:
         ray = self._connect()
-        spec = StageSpec.of(stage)
-        spec_ref = ray.put(spec)
-        task = self._task.options(num_cpus=stage.resources().cpus, num_gpus=self._gpus(ray, stage),
-                                  max_retries=self.retries, retry_exceptions=False)
-        refs: dict[Any, Unit] = {}
-        for unit in units:
-            faults.checkpoint("before-work")
-            refs[task.remote(spec_ref, unit.id, unit.fingerprint)] = unit
-        pending = list(refs)
+        return max(1, int(ray.cluster_resources().get("CPU", 1)))
 
-        def finished() -> Any:
-            nonlocal pending
-            while pending:
-                done, pending = ray.wait(pending, num_returns=1)
-                yield done[0]
+    def _prepared(self, stage: Stage) -> tuple[Any, Any]:
+        """The stage's spec in the object store and its task options, made once per stage."""
+        cached = self._stages.get(id(stage))
+        if cached is None or cached[0] is not stage:
+            ray = self._connect()
+            task = self._task.options(num_cpus=stage.resources().cpus, num_gpus=self._gpus(ray, stage),
+                                      max_retries=self.retries, retry_exceptions=False)
+            cached = (stage, ray.put(StageSpec.of(stage)), task)
+            self._stages[id(stage)] = cached
+        return cached[1], cached[2]
 
+    def submit(self, stage: Stage, unit: Unit, store: StateStore, report: StageReport) -> None:
+        spec_ref, task = self._prepared(stage)
+        faults.checkpoint("before-work")
+        self._refs[task.remote(spec_ref, unit.id, unit.fingerprint, unit.sequence)] = (stage, unit, store, report)
+
+    def in_flight(self) -> int:
+        return len(self._refs)
+
+    def abandon(self) -> None:
+        if self._ray is not None:
+            for ref in self._refs:
+                self._ray.cancel(ref, force=True)
+        self._refs.clear()
+
+    def wait_one(self) -> tuple[Stage, Unit]:
+        ray = self._connect()
         try:
-            for ref in track(finished(), stage.name, total=len(units)):
-                unit = refs[ref]
-                try:
-                    outcome = ray.get(ref)
-                except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
-                        ray.exceptions.OutOfMemoryError, ray.exceptions.TaskUnschedulableError) as exc:
-                    record_lost(unit, store, report, f"{type(exc).__name__}: {exc}", self.retries + 1)
-                    continue
-                except ray.exceptions.RayError as exc:  # e.g. the task could not be deserialized on the worker
-                    record_lost(unit, store, report, f"{type(exc).__name__}: {exc}", 1)
-                    continue
-                record_outcome(unit, outcome, store, report)
+            done, _ = ray.wait(list(self._refs), num_returns=1)
+            stage, unit, store, report = self._refs.pop(done[0])
+            try:
+                outcome = ray.get(done[0])
+            except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
+                    ray.exceptions.OutOfMemoryError, ray.exceptions.TaskUnschedulableError) as exc:
+                record_lost(unit, store, report, f"{type(exc).__name__}: {exc}", self.retries + 1)
+                return stage, unit
+            except ray.exceptions.RayError as exc:  # e.g. the task could not be deserialized on the worker
+                record_lost(unit, store, report, f"{type(exc).__name__}: {exc}", 1)
+                return stage, unit
+            record_outcome(unit, outcome, store, report)
+            return stage, unit
         except BaseException:
-            for ref in pending:  # a storage fault or an interrupt: nothing more runs
-                ray.cancel(ref, force=True)
+            self.abandon()  # a storage fault or an interrupt: nothing more runs
             raise
 
 

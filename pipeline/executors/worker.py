@@ -26,13 +26,13 @@ from ..runner import classify_unit_error
 from .spec import StageSpec
 
 if TYPE_CHECKING:
-    from ..runner import Unit
+    from ..runner import Stage, Unit
 
 log = logging.getLogger("syncpose.pipeline")
 
 DONE, FAILED, STORAGE = "done", "failed", "storage"
 _CACHE_SIZE = 8
-_planned: OrderedDict[str, dict[str, Unit]] = OrderedDict()  # spec key -> unit id -> unit, per process
+_planned: OrderedDict[str, tuple[Stage, dict[str, Unit]]] = OrderedDict()  # spec key -> (stage, unit id -> unit)
 _in_pool = False
 
 
@@ -65,20 +65,30 @@ class _Capture(logging.Handler):
             self.handleError(record)
 
 
-def _units(spec: StageSpec) -> dict[str, Unit]:
+def _planned_unit(spec: StageSpec, unit_id: str, fingerprint: str, sequence: str | None) -> Unit | None:
+    """The unit from this process's plan of the stage (planned once per process). When the plan is older
+    than the unit (a chained stage whose upstream unit finished after this worker planned it), the unit's
+    sequence is planned again before the fingerprints are compared."""
     key = spec.key
     if key in _planned:
         _planned.move_to_end(key)
-        return _planned[key]
-    units = {u.id: u for u in spec.build().plan()}
-    _planned[key] = units
-    while len(_planned) > _CACHE_SIZE:
-        _planned.popitem(last=False)
-    return units
+        stage, units = _planned[key]
+    else:
+        stage = spec.build()
+        units = {u.id: u for u in stage.plan()}
+        _planned[key] = (stage, units)
+        while len(_planned) > _CACHE_SIZE:
+            _planned.popitem(last=False)
+    unit = units.get(unit_id)
+    if sequence is not None and (unit is None or unit.fingerprint != fingerprint):
+        units.update({u.id: u for u in stage.plan_sequence(sequence)})
+        unit = units.get(unit_id)
+    return unit
 
 
-def execute_unit(spec: StageSpec, unit_id: str, fingerprint: str) -> UnitOutcome:
-    """Run the unit ``unit_id`` of the stage ``spec`` describes; never raises for the unit's own errors."""
+def execute_unit(spec: StageSpec, unit_id: str, fingerprint: str, sequence: str | None = None) -> UnitOutcome:
+    """Run the unit ``unit_id`` (of ``sequence``) of the stage ``spec`` describes; never raises for the
+    unit's own errors."""
     start = time.perf_counter()
     worker = f"{socket.gethostname()}:{os.getpid()}"
     capture = _Capture()
@@ -94,14 +104,13 @@ def execute_unit(spec: StageSpec, unit_id: str, fingerprint: str) -> UnitOutcome
 
     try:
         try:
-            units = _units(spec)
+            unit = _planned_unit(spec, unit_id, fingerprint, sequence)
         except Exception as exc:  # noqa: BLE001 - planning failed here though it worked on the driver
             log.exception("%s: the worker could not plan stage %s", unit_id, spec.stage)
             kind, detail = classify_unit_error(exc, spec.run_dir)
             if kind == STORAGE:
                 return outcome(STORAGE, storage=detail)
             return outcome(FAILED, error=f"the worker could not plan the stage: {detail}")
-        unit = units.get(unit_id)
         if unit is None:
             return outcome(FAILED, error="the worker's plan of the stage has no such unit (did the inputs change "
                                          "while the command ran?)")

@@ -64,19 +64,18 @@ class EstimatorStep(Stage):
         return {"label": self.label, "settings": self.settings(), "seed": self.ctx.config.seed}
 
     def plan(self) -> list[Unit]:
-        units = []
-        store = StateStore(self.ctx.layout)
-        for sequence in self.ctx.ingested_sequences():
-            if self.upstream is not None:
-                record = store.read(f"{self.upstream}/{self.label}/{sequence}")
-                if record is not None and record.status == FAILED:
-                    log.info("Skipping %s %s: its %s unit failed (%s)", self.name, sequence, self.upstream, record.error)
-                    continue
-            try:
-                units.append(self.unit(sequence))
-            except Exception as exc:  # noqa: BLE001 - an unreadable input fails its sequence only
-                units.append(unplannable_unit(self.name, sequence, exc, self.qualifier, self.params))
-        return units
+        return [u for sequence in self.ctx.ingested_sequences() for u in self.plan_sequence(sequence)]
+
+    def plan_sequence(self, sequence: str) -> list[Unit]:
+        if self.upstream is not None:
+            record = StateStore(self.ctx.layout).read(f"{self.upstream}/{self.label}/{sequence}")
+            if record is not None and record.status == FAILED:
+                log.info("Skipping %s %s: its %s unit failed (%s)", self.name, sequence, self.upstream, record.error)
+                return []
+        try:
+            return [self.unit(sequence)]
+        except Exception as exc:  # noqa: BLE001 - an unreadable input fails its sequence only
+            return [unplannable_unit(self.name, sequence, exc, self.qualifier, self.params)]
 
     def unit(self, sequence: str) -> Unit:
         raise NotImplementedError

@@ -97,3 +97,22 @@ def test_methods_benchmark_writes_its_three_outputs(run_ctx: RunContext, monkeyp
     # Every evaluation has its picture, linked from the report of its label.
     assert run_ctx.layout.plot("open3d-pass0", "synth_00").exists()
     assert "[png](open3d-pass0/synth_00.png)" in run_ctx.layout.report("open3d-pass0", ".md").read_text()
+
+
+def test_methods_benchmark_on_a_process_pool_gives_the_same_rows(run_ctx: RunContext, monkeypatch) -> None:
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    import methods_benchmark
+
+    from pipeline.executors.pool import ProcessPool
+
+    run_dir = Path(run_ctx.config.run_dir)
+    timing = ("runtime_s", "frames_per_s")
+    first = methods_benchmark.run_benchmark(run_dir, ["open3d"], _config(), out=run_dir / "reports" / "m1")
+    with ProcessPool(2) as pool:
+        second = methods_benchmark.run_benchmark(run_dir, ["open3d"], _config(), out=run_dir / "reports" / "m2",
+                                                 force=True, executor=pool)
+    assert len(second["rows"]) == len(first["rows"]) == 1 and second["rows"][0]["success"]
+    for key, value in first["rows"][0].items():  # Open3D's own threads leave differences of ~1e-14
+        if key not in timing:
+            got = second["rows"][0][key]
+            assert got == pytest.approx(value, rel=1e-9) if isinstance(value, float) else got == value, key
