@@ -87,6 +87,23 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def passes_markdown(first: list[dict], last: list[dict]) -> str:
+    """Pass 0 against pass 1 (after fine-tuning) per sequence: SE(3) / Sim(3) ATE and rotation error."""
+    cell = lambda r: "" if r is None else (f"{_fmt(r['ate_se3_cm'])} / {_fmt(r['ate_sim3_cm'])} / "  # noqa: E731
+                                          f"{_fmt(r['rot_err_mean_deg'])}" + ("" if r["success"] else " (fail)"))
+    by_seq = {r["sequence"]: r for r in last}
+    lines = ["| sequence | pass 0: ATE SE(3) / Sim(3) cm / rot deg | pass 1 | pass 1 - pass 0 SE(3) cm |",
+             "|---|---|---|---|"]
+    for r in first:
+        other = by_seq.get(r["sequence"])
+        diff = "" if other is None or other["ate_se3_cm"] is None or r["ate_se3_cm"] is None else \
+            f"{other['ate_se3_cm'] - r['ate_se3_cm']:+.2f}"
+        lines.append(f"| {r['sequence']} | {cell(r)} | {cell(other)} | {diff} |")
+    ok = [sum(bool(r["success"]) for r in rows) for rows in (first, last)]
+    lines.append(f"| successes | {ok[0]}/{len(first)} | {ok[1]}/{len(last)} | |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="320x240, 40 frames, three families")
@@ -107,16 +124,21 @@ def main(argv: list[str] | None = None) -> int:
     extra = args.args.split()
     backend = extra[extra.index("--backend") + 1] if "--backend" in extra else "rootsift"
     label = f"{backend}-pass0"
+    pass1 = f"{backend}-pass1"  # the learned backend fine-tunes and runs a second pass
     render_suite(work / "suite", frames, width, height, families)
-    rows = []
+    runs = [work / "run_suite"]
     seconds = annotate(work / "suite", work / "run_suite", "folder", extra)
-    rows += collect(work / "run_suite", label)
     print(f"suite annotated in {seconds:.0f} s")
     if not args.no_real and (TUM_SAMPLE / "rgb.txt").exists():
         seconds = annotate(TUM_SAMPLE.parent, work / "run_tum", "tum", extra)
-        rows += collect(work / "run_tum", label)
+        runs.append(work / "run_tum")
         print(f"real sample annotated in {seconds:.0f} s")
-    text = markdown(rows)
+    rows = [r for run in runs for r in collect(run, label)]
+    tuned = [r for run in runs if (run / "reports" / f"{pass1}.parquet").exists() for r in collect(run, pass1)]
+    text = markdown(tuned or rows)
+    if tuned:
+        text = f"Last pass ({pass1}):\n\n{text}\nPass 0 against pass 1:\n\n{passes_markdown(rows, tuned)}"
+        rows = tuned
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "accuracy.md").write_text(f"{width}x{height}, {frames} frames per family (long_loop x3)\n\n" + text)

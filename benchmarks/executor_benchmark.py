@@ -1,8 +1,9 @@
 """Executors compared in one run (README "Scaling out"): wall time and units per second of `annotate` with the
 local executor (1 job), `--jobs 2` (process pool) and Ray with 2 workers (a local instance), on a small
-synthetic suite; and the per-unit cost of each executor on no-op units (startup measured apart).
+synthetic suite and on the demo dataset; and the per-unit cost of each executor on no-op units (startup
+measured apart).
 
-    python benchmarks/executor_benchmark.py [--sequences 6] [--frames 12] [--noop 200] [--out benchmarks/results]
+    python benchmarks/executor_benchmark.py [--sequences 6] [--frames 12] [--no-demo] [--noop 200] [--out benchmarks/results]
 
 Every annotate run is a subprocess with one BLAS/OpenMP thread per process, so 2 workers use 2 cores.
 """
@@ -34,10 +35,10 @@ def render(root: Path, sequences: int, frames: int) -> None:
         write_sequence(root / f"easy_{k:02d}", family_config("easy", num_frames=frames, width=160, height=120), 300 + k)
 
 
-def annotate(root: Path, run: Path, extra: list[str]) -> dict:
+def annotate(root: Path, run: Path, extra: list[str], dataset: str = "folder") -> dict:
     env = dict(os.environ, PYTHONPATH=str(REPO), **THREADS)
     start = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "pipeline.cli", "annotate", "--dataset", "folder", "--root", str(root),
+    done = subprocess.run([sys.executable, "-m", "pipeline.cli", "annotate", "--dataset", dataset, "--root", str(root),
                            "--run-dir", str(run), "--formats", "tum,colmap", *extra],
                           cwd=REPO, env=env, capture_output=True, text=True, timeout=1800)
     wall = time.perf_counter() - start
@@ -80,6 +81,7 @@ def main() -> None:
     parser.add_argument("--sequences", type=int, default=6)
     parser.add_argument("--frames", type=int, default=12)
     parser.add_argument("--noop", type=int, default=200)
+    parser.add_argument("--no-demo", action="store_true", help="skip the demo dataset")
     parser.add_argument("--out", type=Path, default=HERE / "results")
     args = parser.parse_args()
     import logging
@@ -88,18 +90,24 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         render(tmp / "data", args.sequences, args.frames)
-        annotate_results = {name: annotate(tmp / "data", tmp / f"run{k}", extra) for k, (name, extra) in enumerate(CONFIGS)}
-        base = annotate_results["local, 1 job"]["wall_s"]
-        for row in annotate_results.values():
-            row["speedup_vs_1_job"] = round(base / row["wall_s"], 2)
+        datasets = {f"{args.sequences} x easy, {args.frames} frames, 160x120": ("folder", tmp / "data")}
+        if not args.no_demo:
+            datasets["demo (3 sequences, as `make annotate`)"] = ("demo", tmp / "demo_data")
+        annotate_results = {}
+        for d, (title, (dataset, root)) in enumerate(datasets.items()):
+            rows = {name: annotate(root, tmp / f"run{d}_{k}", extra, dataset) for k, (name, extra) in enumerate(CONFIGS)}
+            base = rows["local, 1 job"]["wall_s"]
+            for row in rows.values():
+                row["speedup_vs_1_job"] = round(base / row["wall_s"], 2)
+            annotate_results[title] = rows
         noop = noop_overhead(tmp, args.noop)
-    result = {"suite": f"{args.sequences} x easy, {args.frames} frames, 160x120", "cpus": os.cpu_count(),
-              "annotate": annotate_results, "noop_units": args.noop, "overhead": noop}
-    print(f"annotate on {result['suite']} ({os.cpu_count()} CPUs):")
-    print(f"  {'executor':18s} {'wall s':>8s} {'units':>6s} {'units/s':>8s} {'speed-up':>9s} {'sum of unit s':>14s}")
-    for name, row in annotate_results.items():
-        print(f"  {name:18s} {row['wall_s']:8.1f} {row['units']:6d} {row['units_per_s']:8.2f} "
-              f"{row['speedup_vs_1_job']:9.2f} {row['unit_seconds_sum']:14.1f}")
+    result = {"cpus": os.cpu_count(), "annotate": annotate_results, "noop_units": args.noop, "overhead": noop}
+    for title, rows in annotate_results.items():
+        print(f"annotate on {title} ({os.cpu_count()} CPUs):")
+        print(f"  {'executor':18s} {'wall s':>8s} {'units':>6s} {'units/s':>8s} {'speed-up':>9s} {'sum of unit s':>14s}")
+        for name, row in rows.items():
+            print(f"  {name:18s} {row['wall_s']:8.1f} {row['units']:6d} {row['units_per_s']:8.2f} "
+                  f"{row['speedup_vs_1_job']:9.2f} {row['unit_seconds_sum']:14.1f}")
     print(f"no-op units ({args.noop}): start-up and cost per unit")
     for name, row in noop.items():
         print(f"  {name:18s} start-up {row['startup_s']:6.2f} s   {row['per_unit_ms']:7.2f} ms/unit")

@@ -132,9 +132,9 @@ def _open_store(layout, label: str, sequence: str) -> FeatureStore:  # noqa: ANN
 def _registrations(table) -> list[PairRegistration]:  # noqa: ANN001
     poses, _ = column_to_matrices(table.column("cam_i_from_cam_j"))
     rows = table.select(["i", "j", "num_matches", "num_inliers", "inlier_ratio", "residual_m", "confidence",
-                         "accepted", "reason"]).to_pylist()
+                         "accepted", "reason", "method"]).to_pylist()
     return [PairRegistration(r["i"], r["j"], p, r["num_matches"], r["num_inliers"], r["inlier_ratio"], r["residual_m"],
-                             r["confidence"], r["accepted"], r["reason"]) for r, p in zip(rows, poses)]
+                             r["confidence"], r["accepted"], r["reason"], method=r["method"]) for r, p in zip(rows, poses)]
 
 
 class MatchStep(EstimatorStep):
@@ -151,10 +151,14 @@ class MatchStep(EstimatorStep):
         def work(fp: str) -> UnitResult:
             start = time.perf_counter()
             features = read_manifest(layout.features(self.label, sequence), "features")
+            frames = read_manifest(layout.frames(sequence), "frames")
             matches_path = layout.matches(self.label, "match", sequence)
-            rows, stats = match_sequence(features, matches_path, self.pass_, self.conf.match, seed=self.ctx.config.seed)
+            rows, stats = match_sequence(features, matches_path, self.pass_, self.conf.match, seed=self.ctx.config.seed,
+                                         frames=frames)
             path = write_manifest("pairs", rows, layout.pairs(self.label, "match", sequence), self.meta(fp, start))
-            return UnitResult([matches_path, path], f"{stats['accepted']} of {stats['candidates']} pairs accepted")
+            geometric = f", {stats['geometric_accepted']} of them from geometry" if stats["geometric_accepted"] else ""
+            return UnitResult([matches_path, path],
+                              f"{stats['accepted']} of {stats['candidates']} pairs accepted{geometric}")
 
         return self.make_unit(sequence, inputs, work)
 

@@ -149,10 +149,11 @@ def estimate_orbslam3(frames: pa.Table, config: BaselineConfig) -> BaselineResul
         if current_map >= 0:
             slam.save_trajectory_tum(str(trajectory_file))
         written = trajectory_file.is_file() and trajectory_file.stat().st_size > 0
+        repeated = drop_repeated_stamps(trajectory_file) if written else 0
         saved = read_tum_trajectory(trajectory_file) if written else None
 
     info = {"frames": n, "tracking_losses": losses, "reinitializations": reinits, "maps": current_map + 1,
-            "vocabulary": vocabulary_info}
+            "vocabulary": vocabulary_info, "repeated_trajectory_lines": repeated}
     if current_map < 0:
         raise BaselineError(f"never initialised on {n} frames (too few ORB features with valid depth?)")
     counts = np.bincount(map_of[map_of >= 0], minlength=current_map + 1)
@@ -176,3 +177,18 @@ def estimate_orbslam3(frames: pa.Table, config: BaselineConfig) -> BaselineResul
     log.info("orbslam3 %s: %d/%d frames posed, %d tracking losses, %d maps, vocabulary %s, %.1f s", seq.sequence,
              info["registered"], n, losses, info["maps"], vocabulary_info, runtime)
     return BaselineResult(poses, info, runtime)
+
+
+def drop_repeated_stamps(path: Path) -> int:
+    """ORB-SLAM3's trajectory file can list a frame twice (the same timestamp on consecutive lines, seen after
+    a relocalisation); keep the last line of each run of equal timestamps. Returns how many were dropped."""
+    lines = [line for line in path.read_text(encoding="utf-8").splitlines() if line.strip() and not line.startswith("#")]
+    kept: list[str] = []
+    for line in lines:
+        if kept and kept[-1].split()[0] == line.split()[0]:
+            kept[-1] = line
+        else:
+            kept.append(line)
+    if len(kept) != len(lines):
+        path.write_text("\n".join(kept) + "\n", encoding="utf-8")
+    return len(lines) - len(kept)

@@ -67,6 +67,7 @@ class PairRegistration:
     accepted: bool
     reason: str | None
     matches: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int32))
+    method: str = "features"  # or "geometric" (stages.match.geometric)
 
 
 def register_pairs(
@@ -151,7 +152,7 @@ def pair_rows(registrations: list[PairRegistration], sequence: str, kinds: list[
     for reg, kind, offset in zip(registrations, kinds, match_offsets):
         rows.append({
             "sequence": sequence, "i": reg.i, "j": reg.j, "cam_i_from_cam_j": reg.cam_i_from_cam_j.reshape(16).tolist(),
-            "kind": kind, "method": "features", "step": step, "pass": pass_, "num_matches": reg.num_matches,
+            "kind": kind, "method": reg.method, "step": step, "pass": pass_, "num_matches": reg.num_matches,
             "num_inliers": reg.num_inliers, "inlier_ratio": reg.inlier_ratio, "residual_m": reg.residual_m,
             "confidence": reg.confidence, "accepted": reg.accepted, "reason": reg.reason,
             "match_offset": offset, "match_count": len(reg.matches),

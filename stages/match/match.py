@@ -15,6 +15,7 @@ from stages.common.registration import PairRegistration, RegistrationConfig, pai
 from stages.common.progress import track
 
 from .candidates import CandidateConfig, candidate_pairs
+from .geometric import GeometricConfig, second_chance
 
 log = logging.getLogger("syncpose.match")
 
@@ -23,14 +24,17 @@ log = logging.getLogger("syncpose.match")
 class MatchStageConfig:
     candidates: CandidateConfig = field(default_factory=CandidateConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    geometric: GeometricConfig = field(default_factory=GeometricConfig)
     chunk_pairs: int = 256  # pairs per progress step
 
 
-def match_sequence(features: pa.Table, matches_path: Path, pass_: int, config: MatchStageConfig, seed: int = 0
-                   ) -> tuple[list[dict], dict]:
+def match_sequence(features: pa.Table, matches_path: Path, pass_: int, config: MatchStageConfig, seed: int = 0,
+                   frames: pa.Table | None = None) -> tuple[list[dict], dict]:
     """Register the candidate pairs of one sequence; writes the inlier matches to ``matches_path``.
 
-    Returns the pairs manifest rows and a few counts for the log.
+    With the sequence's ``frames`` (their depth maps), close pairs the features could not register get a
+    second chance from geometry (:mod:`stages.match.geometric`). Returns the pairs manifest rows and a few
+    counts for the log.
     """
     store = FeatureStore.from_manifest(features)
     sequence = features.column("sequence")[0].as_py()
@@ -52,9 +56,12 @@ def match_sequence(features: pa.Table, matches_path: Path, pass_: int, config: M
         if reg is None:
             reg = PairRegistration(i, j, np.eye(4), 0, 0, 0.0, None, 0.0, False, "too few keypoints in a frame")
         regs.append(reg)
+    geometric = {"geometric_tried": 0, "geometric_accepted": 0}
+    if frames is not None and config.geometric.enabled:
+        geometric = second_chance(regs, frames.to_pylist(), store, reg_conf, config.geometric, seed=seed)
     _, offsets = write_matches(matches_path, [r.matches for r in regs])
     rows = pair_rows(regs, sequence, kinds, "match", pass_, offsets)
     accepted = sum(r.accepted for r in regs)
     stats = {"candidates": len(regs), "accepted": accepted,
-             "retrieval_accepted": sum(r.accepted and k == "retrieval" for r, k in zip(regs, kinds))}
+             "retrieval_accepted": sum(r.accepted and k == "retrieval" for r, k in zip(regs, kinds)), **geometric}
     return rows, stats

@@ -81,3 +81,15 @@ def test_unposed_frames_are_nan_rows() -> None:
     assert result.posed.tolist() == [True, True, False, True] and result.num_posed == 3
     with pytest.raises(ValueError, match="N x 4 x 4"):
         BaselineResult(np.eye(4))
+
+
+def test_orbslam3_trajectory_lines_repeating_a_timestamp_keep_the_last(tmp_path: Path) -> None:
+    from stages.baselines.orbslam3 import drop_repeated_stamps
+    from stages.common import read_tum_trajectory
+
+    path = tmp_path / "trajectory.txt"
+    path.write_text("1.0 0 0 0 0 0 0 1\n1.5 1 0 0 0 0 0 1\n1.5 2 0 0 0 0 0 1\n2.0 3 0 0 0 0 0 1\n")
+    assert drop_repeated_stamps(path) == 1
+    saved = read_tum_trajectory(path)
+    assert list(saved.timestamps) == [1.0, 1.5, 2.0] and saved.world_from_cam[1][0, 3] == 2.0
+    assert drop_repeated_stamps(path) == 0
