@@ -15,21 +15,37 @@ is written under a temporary name and moved into place, so a killed write leaves
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Iterator
 from typing import BinaryIO
 
 import numpy as np
 import pyarrow as pa
 
+from manifests.io import storage_error
+
 from .errors import InputError
 
 STORE_VERSION = 1
 MARKER = "store.json"
+
+
+@contextlib.contextmanager
+def _naming(path: Path) -> Iterator[None]:
+    """A disk-full / read-only / quota error of a raw write as a StorageError naming the store file."""
+    try:
+        yield
+    except OSError as exc:
+        error = storage_error(path, exc)
+        if error is None or error is exc:
+            raise
+        raise error from exc
 
 
 class FeatureStoreWriter:
@@ -54,9 +70,10 @@ class FeatureStoreWriter:
         if points.shape != (k, 3) or descriptors.shape != (k, self.dim) or keypoints.shape != (k, 2):
             raise ValueError(f"feature arrays disagree: {keypoints.shape}, {points.shape}, {descriptors.shape}")
         offset = self.rows
-        self._files["keypoints.f32"].write(np.ascontiguousarray(keypoints, dtype="<f4").tobytes())
-        self._files["points.f32"].write(np.ascontiguousarray(points, dtype="<f4").tobytes())
-        self._files["descriptors.f16"].write(np.ascontiguousarray(descriptors, dtype="<f2").tobytes())
+        for name, array, dtype in (("keypoints.f32", keypoints, "<f4"), ("points.f32", points, "<f4"),
+                                   ("descriptors.f16", descriptors, "<f2")):
+            with _naming(self.folder / name):
+                self._files[name].write(np.ascontiguousarray(array, dtype=dtype).tobytes())
         self.rows += k
         self.frames += 1
         return offset
@@ -64,7 +81,8 @@ class FeatureStoreWriter:
     def descriptors_so_far(self) -> np.ndarray:
         """[rows x D] float16 view of what was appended (flushes; for building the retrieval codebook)."""
         handle = self._files["descriptors.f16"]
-        handle.flush()
+        with _naming(self.folder / "descriptors.f16"):
+            handle.flush()
         if self.rows == 0:
             return np.zeros((0, self.dim), dtype=np.float16)
         return np.memmap(self.tmp / "descriptors.f16", dtype="<f2", mode="r", shape=(self.rows, self.dim))
@@ -73,15 +91,18 @@ class FeatureStoreWriter:
         """Write the retrieval descriptors [N x G] and the marker, then move the store into place."""
         if len(global_descriptors) != self.frames:
             raise ValueError(f"{len(global_descriptors)} global descriptors for {self.frames} frames")
-        for handle in self._files.values():
-            handle.flush()
-            os.fsync(handle.fileno())
-            handle.close()
+        for name, handle in self._files.items():
+            with _naming(self.folder / name):
+                handle.flush()
+                os.fsync(handle.fileno())
+                handle.close()
         glob = np.ascontiguousarray(global_descriptors, dtype="<f4")
-        (self.tmp / "global.f32").write_bytes(glob.tobytes())
+        with _naming(self.folder / "global.f32"):
+            (self.tmp / "global.f32").write_bytes(glob.tobytes())
         meta = {"version": STORE_VERSION, "backend": self.backend, "rows": self.rows, "frames": self.frames,
                 "descriptor_dim": self.dim, "global_dim": int(glob.shape[1]) if glob.ndim == 2 else 0}
-        (self.tmp / MARKER).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        with _naming(self.folder / MARKER):
+            (self.tmp / MARKER).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
         if self.folder.exists():  # replace an older store: move it aside first, then drop it
             old = Path(tempfile.mkdtemp(prefix=f".{self.folder.name}.", suffix=".old", dir=self.folder.parent))
             os.replace(self.folder, old / "store")
@@ -93,7 +114,10 @@ class FeatureStoreWriter:
 
     def abort(self) -> None:
         for handle in self._files.values():
-            handle.close()
+            try:
+                handle.close()  # flushes what is buffered: may meet the same full disk, and is thrown away
+            except OSError:
+                pass
         shutil.rmtree(self.tmp, ignore_errors=True)
 
 

@@ -209,7 +209,7 @@ def test_disk_full_while_pycolmap_writes(ingested: tuple[Path, Path], monkeypatc
 
 def test_disk_full_while_a_stage_writes_its_own_arrays(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The features stage writes its binary store with plain file writes, not through manifests.io: a full
-    disk there stops the command the same way, and its half-written store is removed."""
+    disk there stops the command the same way, names the store file, and its half-written store is removed."""
     from stages.synth import family_config, write_sequences
 
     data = tmp_path / "data"
@@ -223,7 +223,8 @@ def test_disk_full_while_a_stage_writes_its_own_arrays(tmp_path: Path, monkeypat
     with monkeypatch.context() as patch:
         disk = FullDisk(patch, run / "artifacts", after=1)
         code, out = cli(*annotate, run)
-        assert code == 2 and f"{run}: cannot write: the disk is full" in out, out
+        store = run / "artifacts" / "features" / "rootsift-pass0" / "easy_00"  # the message names the store file
+        assert code == 2 and "cannot write: the disk is full" in out and str(store) in out, out
         assert disk.hit and not temporaries(run)
         disk.free()
     assert cli(*annotate, run)[0] == 0
