@@ -72,7 +72,8 @@ class StateStore:
         return records
 
     def outputs_exist(self, record: UnitRecord) -> bool:
-        return all(self.resolve(p).exists() for p in record.outputs)
+        """Every output is there: a file, or a folder with something in it (an emptied store is gone)."""
+        return all(_present(self.resolve(p)) for p in record.outputs)
 
     def resolve(self, output: str) -> Path:
         path = Path(output)
@@ -83,3 +84,9 @@ class StateStore:
             return output.resolve().relative_to(self.layout.root.resolve()).as_posix()
         except ValueError:
             return str(output.resolve())
+
+
+def _present(path: Path) -> bool:
+    if path.is_dir():
+        return any(path.iterdir())
+    return path.exists()

@@ -55,3 +55,17 @@ def test_pool_starts_a_sequences_next_stage_while_another_is_still_in_the_first(
     slow_first_stage_end = _times(ctx, 0, "seq_a")["end"]
     for s in ("seq_b", "seq_c"):
         assert _times(ctx, 2, s)["end"] < slow_first_stage_end, f"{s} waited for seq_a's first stage"
+
+
+def test_an_emptied_output_folder_makes_its_unit_run_again(tmp_path: Path) -> None:
+    from pipeline.state import DONE, StateStore, UnitRecord
+
+    ctx = _ctx(tmp_path)
+    store = StateStore(ctx.layout)
+    folder = ctx.layout.root / "artifacts" / "store"
+    folder.mkdir(parents=True)
+    record = UnitRecord(unit="x/seq", stage="x", sequence="seq", status=DONE, fingerprint="f",
+                        outputs=[store.relative(folder)])
+    assert not store.outputs_exist(record), "an empty folder is not an output"
+    (folder / "data.bin").write_bytes(b"1")
+    assert store.outputs_exist(record)
