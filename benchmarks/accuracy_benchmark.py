@@ -62,7 +62,8 @@ def collect(run: Path, label: str) -> list[dict]:
         rows.append({"sequence": r["sequence"], "frames": r["num_frames"], "posed": r["num_estimated"],
                      "ate_se3_cm": r["ate_se3_cm"], "ate_sim3_cm": r["ate_sim3_cm"],
                      "rot_err_mean_deg": r.get("rot_err_mean_deg"), "trivial_ate_cm": r.get("trivial_ate_cm"),
-                     "success": r["success"], "likely_failed": q.get("likely_failed"),
+                     "success": r["success"], "depth_agreement": q.get("depth_agreement"),
+                     "likely_failed": q.get("likely_failed"),
                      "refinement": q.get("refinement"), "refinement_gain": q.get("refinement_gain"),
                      "runtime_s": q.get("runtime_s"), "reason": q.get("reason")})
     return rows

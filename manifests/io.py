@@ -24,7 +24,7 @@ from typing import Any, BinaryIO
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .schemas import SCHEMA_VERSION, schema_for
+from .schemas import ADDED_COLUMNS, SCHEMA_VERSION, schema_for
 
 KIND_KEY = b"syncpose.manifest"
 VERSION_KEY = b"syncpose.schema_version"
@@ -294,6 +294,8 @@ def read_manifest(path: str | os.PathLike[str], kind: str) -> pa.Table:
         raise ManifestError(path, f"could not read the data (truncated or corrupt?): {exc}") from exc
     problems = []
     for field in expected:
+        if field.name not in table.column_names and field.nullable and field.name in ADDED_COLUMNS.get(kind, ()):
+            table = table.append_column(field, pa.nulls(table.num_rows, field.type))
         if field.name not in table.column_names:
             problems.append(f"missing column {field.name!r}")
         elif not table.schema.field(field.name).type.equals(field.type):

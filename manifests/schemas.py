@@ -157,6 +157,7 @@ QUALITY = pa.schema(
         pa.field("pairs_dropped_by_sync", pa.int32(), nullable=False),  # inconsistent with the solution
         pa.field("components", pa.int32(), nullable=False),  # before bridging
         pa.field("frames_interpolated", pa.int32(), nullable=False),
+        pa.field("depth_agreement", pa.float64()),  # median dense depth consistency of frames apart (0-1)
         pa.field("refinement", pa.string()),  # what refinement was kept, e.g. "bundle" or "none"
         pa.field("refinement_gain", pa.float64()),  # held-out residual before / after (> 1 = helped)
         pa.field("runtime_s", pa.float64()),
@@ -189,6 +190,10 @@ CHECKPOINTS = pa.schema(
         pa.field("created_at", pa.string(), nullable=False),  # UTC, ISO 8601
     ]
 )
+
+#: Nullable columns added to a kind within the current schema version: files written before read them as
+#: null instead of being refused (a full version bump would make every run directory re-ingest).
+ADDED_COLUMNS: dict[str, frozenset[str]] = {"quality": frozenset({"depth_agreement"})}
 
 #: Every manifest kind by name. Later stages register theirs with :func:`register_schema`.
 SCHEMAS: dict[str, pa.Schema] = {

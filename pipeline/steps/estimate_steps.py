@@ -24,6 +24,7 @@ from stages.common.poses import orthonormalize, pose_rows
 from stages.common.registration import PairRegistration, pair_rows
 from stages.features import extract_sequence
 from stages.match import match_sequence
+from stages.refine.consistency import depth_agreement
 from stages.refine.refine import refine_sequence
 from stages.sync import synchronize_sequence
 
@@ -240,9 +241,12 @@ class RefineStep(EstimatorStep):
                              orthonormalize(outcome.world_from_cam), self.conf.features.backend, self.pass_,
                              synced.column("confidence").to_numpy(), kinds)
             stats = json.loads(read_metadata(layout.sync_poses(self.label, sequence)).get("stats", "{}"))
+            stats["depth_agreement"] = depth_agreement(frames.to_pylist(), outcome.world_from_cam, registered,
+                                                       gap=self.conf.quality.agreement_gap)
             quality = self.conf.quality.judge(stats)
             quality_row = {"sequence": sequence, "method": self.conf.features.backend, "pass": self.pass_,
-                           **{k: stats.get(k) for k in QUALITY_FROM_SYNC}, "refinement": outcome.kept,
+                           **{k: stats.get(k) for k in QUALITY_FROM_SYNC}, "depth_agreement": stats["depth_agreement"],
+                           "refinement": outcome.kept,
                            "refinement_gain": outcome.gain, "runtime_s": runtime, **quality}
             quality_path = write_manifest("quality", [quality_row], layout.quality(self.label, sequence), {"fingerprint": fp})
             path = write_manifest("poses", rows, layout.poses(self.label, sequence),

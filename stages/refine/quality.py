@@ -15,6 +15,8 @@ class QualityConfig:
     max_components: int = 1
     max_median_residual_m: float = 0.03
     max_median_residual_deg: float = 2.0
+    min_depth_agreement: float = 0.6  # dense depth consistency of frames apart (stages.refine.consistency)
+    agreement_gap: int = 10  # frames apart for that check
 
     def judge(self, stats: dict[str, Any]) -> dict[str, Any]:
         """-> {"likely_failed": bool, "reason": str | None} from the sync stage's statistics."""
@@ -36,4 +38,7 @@ class QualityConfig:
             reasons.append("no synchronized pairs")
         elif res_m > self.max_median_residual_m or (res_deg or 0.0) > self.max_median_residual_deg:
             reasons.append(f"median pair residual {res_m * 100:.1f} cm / {res_deg:.1f} deg after sync")
+        agreement = stats.get("depth_agreement")
+        if agreement is not None and agreement < self.min_depth_agreement:
+            reasons.append(f"depth maps agree on only {agreement:.0%} of pixels {self.agreement_gap} frames apart")
         return {"likely_failed": bool(reasons), "reason": "; ".join(reasons) or None}

@@ -1,0 +1,75 @@
+"""Dense depth consistency of a trajectory, without ground truth.
+
+The pairs that made a trajectory were judged on sparse keypoints; the depth maps are a second, dense
+witness. For frames ``gap`` apart, frame j's depth pixels are lifted, moved into camera i with the
+estimated poses and projected; where camera i sees them and measured a depth, the two depths should agree.
+A right trajectory makes most of them agree (up to occlusions and sensor noise); a trajectory whose
+motion is wrong (too short, rotated, slid) does not, once the frames are far enough apart for the error to
+show. The median agreement over the sequence's frame pairs goes into the quality verdict.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from stages.common.rgbd import Camera, load_depth
+
+
+def _grid(depth: np.ndarray, samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """Regular grid of about ``samples`` pixels: ([P x 2] pixels, [P] depths), valid depth only."""
+    step = max(1, int(round(np.sqrt(depth.size / samples))))
+    rows, cols = np.mgrid[0:depth.shape[0]:step, 0:depth.shape[1]:step]
+    z = depth[rows, cols].reshape(-1)
+    pixels = np.stack([cols.reshape(-1), rows.reshape(-1)], axis=1).astype(np.float64)
+    ok = z > 0
+    return pixels[ok], z[ok].astype(np.float64)
+
+
+def pair_agreement(depth_i: np.ndarray, depth_j: np.ndarray, camera: Camera, cam_i_from_cam_j: np.ndarray,
+                   samples: int = 3000, relative_tolerance: float = 0.03, min_visible: float = 0.2) -> float | None:
+    """Share of frame j's depth pixels that land in frame i with a depth within ``relative_tolerance`` (+1 cm)
+    of frame i's measurement; None when fewer than ``min_visible`` of them land where i measured depth.
+
+    depth_i, depth_j: [H x W] metres (0 = invalid); cam_i_from_cam_j: [4 x 4]."""
+    pixels, z = _grid(depth_j, samples)
+    if len(z) < 50:
+        return None
+    points = camera.lift(camera.undistort_pixels(pixels), z) @ cam_i_from_cam_j[:3, :3].T + cam_i_from_cam_j[:3, 3]
+    front = points[:, 2] > 0.05
+    u = camera.fx * points[:, 0] / np.where(front, points[:, 2], 1.0) + camera.cx
+    v = camera.fy * points[:, 1] / np.where(front, points[:, 2], 1.0) + camera.cy
+    cols, rows = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
+    inside = front & (cols >= 0) & (cols < depth_i.shape[1]) & (rows >= 0) & (rows < depth_i.shape[0])
+    measured = np.zeros(len(z))
+    measured[inside] = depth_i[rows[inside], cols[inside]]
+    visible = inside & (measured > 0)
+    if visible.sum() < min_visible * len(z):
+        return None
+    predicted = points[visible, 2]
+    agree = np.abs(predicted - measured[visible]) < relative_tolerance * measured[visible] + 0.01
+    return float(agree.mean())
+
+
+def depth_agreement(frames: list[dict[str, Any]], world_from_cam: np.ndarray, registered: np.ndarray,
+                    gap: int = 10, max_pairs: int = 60, samples: int = 3000) -> float | None:
+    """Median :func:`pair_agreement` over up to ``max_pairs`` evenly spread frame pairs (i, i + gap) of
+    registered frames (a shorter gap for short sequences); None when no pair overlaps.
+
+    frames: rows of the frames manifest, world_from_cam: [N x 4 x 4], registered: [N] bool."""
+    n = len(frames)
+    gap = max(1, min(gap, n // 2))
+    starts = [i for i in range(n - gap) if registered[i] and registered[i + gap]]
+    if not starts:
+        return None
+    chosen = [starts[k] for k in np.unique(np.linspace(0, len(starts) - 1, min(max_pairs, len(starts))).astype(int))]
+    values = []
+    for i in chosen:
+        j = i + gap
+        relative = np.linalg.inv(world_from_cam[i]) @ world_from_cam[j]
+        value = pair_agreement(load_depth(frames[i]), load_depth(frames[j]), Camera.from_row(frames[i]), relative,
+                               samples)
+        if value is not None:
+            values.append(value)
+    return float(np.median(values)) if values else None
