@@ -9,7 +9,8 @@ Part 2 (scaling): ``long_loop`` sequences of N = 250 / 500 / 1000 / 2000 frames 
 (target <= 2.2) and the peak resident memory of each process (it should not grow with N beyond the
 manifests). All numbers come from this one run.
 
-Usage: python benchmarks/estimate_benchmark.py [--quick] [--out DIR]
+Usage: python benchmarks/estimate_benchmark.py [--quick] [--out DIR] [--skip-throughput|--skip-scaling]
+       [--sizes 250,500,1000,2000] [--scaling-resolution 160x120]
 """
 
 from __future__ import annotations
@@ -101,17 +102,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", type=Path, default=HERE / "results")
     parser.add_argument("--skip-scaling", action="store_true")
+    parser.add_argument("--skip-throughput", action="store_true")
+    parser.add_argument("--sizes", help="comma-separated scaling lengths (default 250,500,1000,2000; quick 100,200,400)")
+    parser.add_argument("--scaling-resolution", help="WxH of the scaling sequences (default 320x240; quick 160x120)")
     args = parser.parse_args(argv)
     work = args.out / "estimate_work"
     start = time.perf_counter()
-    if args.quick:
-        lines = throughput(work, 150, 320, 240)
-        if not args.skip_scaling:
-            lines += [""] + scaling(work, [100, 200, 400], 160, 120)
-    else:
-        lines = throughput(work, 150, 640, 480)
-        if not args.skip_scaling:
-            lines += [""] + scaling(work, [250, 500, 1000, 2000], 320, 240)
+    sizes = [int(v) for v in args.sizes.split(",")] if args.sizes else ([100, 200, 400] if args.quick else [250, 500, 1000, 2000])
+    width, height = (int(v) for v in (args.scaling_resolution or ("160x120" if args.quick else "320x240")).split("x"))
+    lines: list[str] = []
+    if not args.skip_throughput:
+        lines = throughput(work, 150, 320, 240) if args.quick else throughput(work, 150, 640, 480)
+    if not args.skip_scaling:
+        lines += [""] + scaling(work, sizes, width, height)
     text = "\n".join(lines) + "\n"
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -129,15 +129,15 @@ def _long_edges_against_short(num_views: int, pairs: torch.Tensor, transforms: t
                               config: SyncStageConfig) -> np.ndarray:
     """[E] bool: long edges (span > short_span) that the robust solution of the short edges contradicts.
 
-    Only when the short edges alone connect what the whole graph connects; otherwise nothing is rejected.
+    Only when the short edges alone connect every view (the robust solve needs a connected graph; a graph
+    of several components is joined by bridges later); otherwise nothing is rejected.
     """
     span = (pairs[:, 1] - pairs[:, 0]).abs()
     rejected = np.zeros(len(pairs), bool)
     if config.short_span is None or not bool((span > config.short_span).any()):
         return rejected
     short = (span <= config.short_span) & (conf > 0)
-    if int(syncmatch.connected_components(num_views, pairs[short]).max()) != int(
-            syncmatch.connected_components(num_views, pairs[conf > 0]).max()):
+    if int(syncmatch.connected_components(num_views, pairs[short]).max()) != 0:
         return rejected
     base = syncmatch.robust_synchronize(num_views, pairs[short], transforms[short], conf[short], config.robust())
     rot, trans = syncmatch.pair_residuals(base.world_from_cam, pairs, transforms)

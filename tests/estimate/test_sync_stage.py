@@ -82,3 +82,13 @@ def test_consistent_wrong_long_pairs_do_not_outvote_the_short_ones() -> None:
     solution = solve(n, graph, SyncStageConfig())
     assert _aligned_error(solution.world_from_cam, truth, list(range(n))) < 1e-5
     assert solution.dropped[len(short):].all() and not solution.dropped[:len(short)].any()
+
+
+def test_two_components_with_a_long_pair_inside_one_are_bridged_not_an_error() -> None:
+    # Seen on a real run: the short-pair check solved the short pairs of a graph that has several
+    # components anyway, and that solve refused the disconnected graph.
+    truth = random_walk_poses(12, torch.Generator().manual_seed(2)).numpy()
+    pairs = [(0, 1)] + [(i, i + 1) for i in range(2, 11)] + [(2, 11)]
+    solution = solve(12, _graph(truth, pairs), SyncStageConfig())
+    assert solution.components == 2 and solution.registered.all()
+    assert _aligned_error(solution.world_from_cam, truth, list(range(2, 12))) < 1e-6
