@@ -16,6 +16,7 @@ Usage: python benchmarks/estimate_benchmark.py [--quick] [--out DIR] [--skip-thr
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import subprocess
 import sys
@@ -80,16 +81,24 @@ def throughput(work: Path, frames: int, width: int, height: int) -> list[str]:
     return lines
 
 
-def scaling(work: Path, sizes: list[int], width: int, height: int) -> list[str]:
+def scaling(work: Path, sizes: list[int], width: int, height: int, constant_spacing: bool = False) -> list[str]:
+    """``long_loop`` of N frames goes round the room twice whatever N (denser frames for larger N); with
+    ``constant_spacing`` it goes round 2 N / 900 times instead, so every N has the same motion per frame and
+    a longer sequence is a longer video."""
     rows = []
+    tag = "_spaced" if constant_spacing else ""
     for n in sizes:
-        root = work / f"scaling_{n}"
-        write_sequence(root / f"long_loop_{n}", family_config("long_loop", num_frames=n, width=width, height=height), 7100)
-        seconds, rss = run_annotate(root, work / f"scaling_{n}_run", ["--force"])
-        secs = stage_seconds(work / f"scaling_{n}_run")
+        root = work / f"scaling{tag}_{n}"
+        config = family_config("long_loop", num_frames=n, width=width, height=height)
+        if constant_spacing:
+            config = dataclasses.replace(config, trajectory=dataclasses.replace(config.trajectory, loops=2.0 * n / 900))
+        write_sequence(root / f"long_loop_{n}", config, 7100)
+        seconds, rss = run_annotate(root, work / f"scaling{tag}_{n}_run", ["--force"])
+        secs = stage_seconds(work / f"scaling{tag}_{n}_run")
         rows.append((n, seconds, sum(secs.values()), rss))
         print(f"N={n}: {seconds:.1f} s wall, {sum(secs.values()):.1f} s estimator, {rss:.0f} MiB", flush=True)
-    lines = [f"## Scaling: long_loop at {width}x{height}, rootsift", "",
+    lines = [f"## Scaling: long_loop at {width}x{height}, rootsift"
+             + (", constant motion per frame (2 N / 900 loops)" if constant_spacing else ", two loops whatever N"), "",
              "| N | wall s | estimator s | time(N)/time(N/2) | peak RSS MiB | RSS / RSS(first) |", "|---|---|---|---|---|---|"]
     for k, (n, wall, est, rss) in enumerate(rows):
         ratio = f"{est / rows[k - 1][2]:.2f}" if k else "-"
@@ -104,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-scaling", action="store_true")
     parser.add_argument("--skip-throughput", action="store_true")
     parser.add_argument("--sizes", help="comma-separated scaling lengths (default 250,500,1000,2000; quick 100,200,400)")
+    parser.add_argument("--constant-spacing", action="store_true",
+                        help="scaling sequences with the same motion per frame (longer paths), not denser frames")
     parser.add_argument("--scaling-resolution", help="WxH of the scaling sequences (default 320x240; quick 160x120)")
     args = parser.parse_args(argv)
     work = args.out / "estimate_work"
@@ -114,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_throughput:
         lines = throughput(work, 150, 320, 240) if args.quick else throughput(work, 150, 640, 480)
     if not args.skip_scaling:
-        lines += [""] + scaling(work, sizes, width, height)
+        lines += [""] + scaling(work, sizes, width, height, args.constant_spacing)
     text = "\n".join(lines) + "\n"
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
