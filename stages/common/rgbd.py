@@ -95,6 +95,19 @@ def load_depth(row: dict[str, Any]) -> np.ndarray:
     return raw.astype(np.float32) / np.float32(row["depth_scale"])
 
 
+def depth_grid(depth: np.ndarray, samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """The valid depth pixels of a regular grid of about ``samples`` pixels, in row-major order.
+
+    depth: [H x W] metres (0 = invalid) -> ([P x 2] (x, y) pixels float64, [P] depths float64)
+    """
+    step = max(1, int(round(np.sqrt(depth.size / samples))))
+    rows, cols = np.mgrid[0:depth.shape[0]:step, 0:depth.shape[1]:step]
+    z = depth[rows, cols].reshape(-1).astype(np.float64)
+    pixels = np.stack([cols.reshape(-1), rows.reshape(-1)], axis=1).astype(np.float64)
+    ok = z > 0
+    return pixels[ok], z[ok]
+
+
 def sample_depth(depth: np.ndarray, pixels: np.ndarray, max_relative_jump: float = 0.05,
                  min_depth: float = 0.1, max_depth: float = 10.0) -> np.ndarray:
     """Depth at the nearest pixel of each position, 0 where invalid or on a depth edge.

@@ -27,11 +27,14 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch
 from scipy.spatial import cKDTree
 
+import syncmatch
 from stages.common.feature_store import FeatureStore
+from stages.common.progress import track
 from stages.common.registration import PairRegistration, RegistrationConfig
-from stages.common.rgbd import Camera, load_depth
+from stages.common.rgbd import Camera, depth_grid, load_depth
 
 log = logging.getLogger("syncpose.match")
 
@@ -102,10 +105,7 @@ def make_cloud(depth: np.ndarray, camera: Camera, config: GeometricConfig) -> Cl
     """The frame's depth as a multi-level cloud with normals; None when too little depth is valid.
 
     depth: [H x W] metres (0 = invalid)."""
-    s = max(1, int(round(np.sqrt(depth.size / config.max_pixels))))
-    rows, cols = np.mgrid[0:depth.shape[0]:s, 0:depth.shape[1]:s]
-    z = depth[rows, cols].reshape(-1).astype(np.float64)
-    pixels = np.stack([cols.reshape(-1), rows.reshape(-1)], axis=1).astype(np.float64)
+    pixels, z = depth_grid(depth, config.max_pixels)
     ok = (z > config.min_depth_m) & (z < config.max_depth_m)
     if ok.sum() < config.min_points:
         return None
@@ -316,10 +316,6 @@ def geometric_candidates(regs: list[PairRegistration], config: GeometricConfig) 
 def second_chance(regs: list[PairRegistration], frames: list[dict[str, Any]], store: FeatureStore,
                   registration: RegistrationConfig, config: GeometricConfig, seed: int = 0) -> dict[str, int]:
     """Try the chosen rejected pairs from geometry, replacing those it accepts in ``regs``; returns counts."""
-    from stages.common.progress import track
-    import syncmatch
-    import torch
-
     todo = geometric_candidates(regs, config) if config.enabled else []
     clouds: dict[int, Cloud | None] = {}
 

@@ -14,17 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from stages.common.rgbd import Camera, load_depth
-
-
-def _grid(depth: np.ndarray, samples: int) -> tuple[np.ndarray, np.ndarray]:
-    """Regular grid of about ``samples`` pixels: ([P x 2] pixels, [P] depths), valid depth only."""
-    step = max(1, int(round(np.sqrt(depth.size / samples))))
-    rows, cols = np.mgrid[0:depth.shape[0]:step, 0:depth.shape[1]:step]
-    z = depth[rows, cols].reshape(-1)
-    pixels = np.stack([cols.reshape(-1), rows.reshape(-1)], axis=1).astype(np.float64)
-    ok = z > 0
-    return pixels[ok], z[ok].astype(np.float64)
+from stages.common.rgbd import Camera, depth_grid, load_depth
 
 
 def pair_agreement(depth_i: np.ndarray, depth_j: np.ndarray, camera: Camera, cam_i_from_cam_j: np.ndarray,
@@ -33,7 +23,7 @@ def pair_agreement(depth_i: np.ndarray, depth_j: np.ndarray, camera: Camera, cam
     of frame i's measurement; None when fewer than ``min_visible`` of them land where i measured depth.
 
     depth_i, depth_j: [H x W] metres (0 = invalid); cam_i_from_cam_j: [4 x 4]."""
-    pixels, z = _grid(depth_j, samples)
+    pixels, z = depth_grid(depth_j, samples)
     if len(z) < 50:
         return None
     points = camera.lift(camera.undistort_pixels(pixels), z) @ cam_i_from_cam_j[:3, :3].T + cam_i_from_cam_j[:3, 3]
