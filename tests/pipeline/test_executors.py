@@ -7,6 +7,7 @@ Every run is a subprocess with one BLAS/OpenMP thread, so the runs being compare
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import signal
 import threading
@@ -165,11 +166,15 @@ def test_ray_equals_local_when_a_worker_is_killed_mid_unit(root: Path, reference
 @needs_ray
 def test_ray_driver_killed_mid_run_then_rerun_skips_finished_units(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001
     run = tmp_path / "run"
-    # after-work@5: ingest 2 and features 2 recorded, the first match unit returned but not recorded.
+    # after-work@5: four units recorded (ingest 2, then the first two estimator units to come back: the
+    # stages are chained per sequence, so which ones depends on the workers), the fifth returned but not recorded.
     killed = _annotate(root, run, "--executor", "ray", "--jobs", "2", env={"SYNCPOSE_FAULT": "after-work@5"})
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
+    done = sorted(r["unit"] for r in map(json.loads, (p.read_text() for p in (run / "state").rglob("*.json")))
+                  if r["status"] == "done")
+    assert len(done) == 4 and {"ingest/easy_a", "ingest/easy_b"} <= set(done), done
     resumed = _annotate(root, run, "--executor", "ray", "--jobs", "2")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    for unit in ("ingest/easy_a", "ingest/easy_b", "features/rootsift-pass0/easy_a", "features/rootsift-pass0/easy_b"):
+    for unit in done:
         assert f"Skipping {unit}: nothing changed" in resumed.stderr
     _assert_same(run, reference)
