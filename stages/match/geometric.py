@@ -51,6 +51,8 @@ class GeometricConfig:
     max_depth_m: float = 5.0
     voxels_m: tuple[float, ...] = (0.08, 0.04, 0.02)  # ICP levels, coarse to fine
     iterations: int = 12  # per level
+    max_icp_points: int = 3000  # source points per ICP level (a regular subset; the target keeps all)
+    converged_step: float = 1e-5  # ICP stops when the update (rad, m) is smaller
     normal_neighbours: int = 12
     min_points: int = 300  # per cloud at the finest level
     min_fitness: float = 0.4  # share of source points with a target point within 2 voxels
@@ -82,9 +84,11 @@ def _voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     if len(points) == 0:
         return points
     keys = np.floor(points / voxel).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inverse.reshape(-1), points)
+    keys -= keys.min(axis=0)
+    extent = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]  # x-major: lexicographic order
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    sums = np.stack([np.bincount(inverse, weights=points[:, c], minlength=len(counts)) for c in range(3)], axis=1)
     return sums / counts[:, None]
 
 
@@ -146,6 +150,7 @@ def _icp(source: Cloud, target: Cloud, init: np.ndarray, config: GeometricConfig
     transform = init.copy()
     for (src, _, _), (tgt, tgt_n, tree), voxel in zip(source.levels, target.levels, config.voxels_m):
         cutoff = 2.0 * voxel
+        src = src[::max(1, int(np.ceil(len(src) / config.max_icp_points)))]  # a regular subset: ICP cost bounded
         for _ in range(config.iterations):
             moved = src @ transform[:3, :3].T + transform[:3, 3]
             dist, idx = tree.query(moved, distance_upper_bound=cutoff)
@@ -159,7 +164,7 @@ def _icp(source: Cloud, target: Cloud, init: np.ndarray, config: GeometricConfig
             hess = (jac * w[:, None]).T @ jac + 1e-9 * np.eye(6)
             step = -np.linalg.solve(hess, (jac * w[:, None]).T @ r)
             transform = _se3_exp(step) @ transform
-            if np.linalg.norm(step) < 1e-6:
+            if np.linalg.norm(step) < config.converged_step:
                 break
     return transform
 

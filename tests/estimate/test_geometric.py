@@ -16,7 +16,7 @@ from stages.common.registration import PairRegistration, RegistrationConfig
 from stages.common.rgbd import Camera, load_depth
 from stages.features import FeatureConfig, extract_sequence
 from stages.match import MatchStageConfig, match_sequence
-from stages.match.geometric import GeometricConfig, cloud_from_points, make_cloud, register_geometric
+from stages.match.geometric import GeometricConfig, _voxel_downsample, cloud_from_points, make_cloud, register_geometric
 
 from .conftest import ingest
 
@@ -122,3 +122,11 @@ def test_blank_frames_are_registered_by_geometry(easy_sequence: Path, tmp_path: 
     for r in geometric:
         angle, shift = _error(frames, r["i"], r["j"], np.array(r["cam_i_from_cam_j"]).reshape(4, 4))
         assert angle < 1.0 and shift < 0.03, (r["i"], r["j"], angle, shift)
+
+
+def test_voxel_downsampling_gives_the_mean_of_each_voxel_in_lexicographic_order() -> None:
+    points = np.random.default_rng(RNG_SEED).uniform(-0.5, 0.5, size=(500, 3))
+    voxel = 0.25
+    keys = [tuple(k) for k in np.floor(points / voxel).astype(int)]
+    expected = [np.mean([p for p, k in zip(points, keys) if k == key], axis=0) for key in sorted(set(keys))]
+    np.testing.assert_allclose(_voxel_downsample(points, voxel), np.array(expected), atol=1e-12)
