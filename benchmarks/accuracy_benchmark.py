@@ -28,15 +28,15 @@ TUM_SAMPLE = HERE.parent.parent / "shared" / "data" / "tum_fr1_rpy_head"
 SEED = 9000  # the tests use seeds below 1000
 
 
-def render_suite(root: Path, frames: int, width: int, height: int, families: list[str]) -> None:
+def render_suite(root: Path, frames: int, width: int, height: int, families: list[str], seed: int = SEED) -> None:
     for k, family in enumerate(families):
         n = frames * 3 if family == "long_loop" else frames
-        write_sequence(root / family, family_config(family, num_frames=n, width=width, height=height), SEED + k)
+        write_sequence(root / family, family_config(family, num_frames=n, width=width, height=height), seed + k)
     # Every 8th frame (the same path at 1/8 of the frame rate): wide baselines; fast motion is meant to be hard.
     for k, family in enumerate(("easy", "low_texture", "fast_motion")):
         if family in families:
             conf = family_config(family, num_frames=frames, width=width, height=height, fps=30.0 / 8)
-            write_sequence(root / f"sparse_{family}", conf, SEED + 100 + k)
+            write_sequence(root / f"sparse_{family}", conf, seed + 100 + k)
 
 
 def annotate(root: Path, run: Path, dataset: str, extra: list[str]) -> float:
@@ -65,6 +65,7 @@ def collect(run: Path, label: str) -> list[dict]:
                      "success": r["success"], "depth_agreement": q.get("depth_agreement"),
                      "likely_failed": q.get("likely_failed"),
                      "refinement": q.get("refinement"), "refinement_gain": q.get("refinement_gain"),
+                     "poses_from_pass": q.get("poses_from_pass"),
                      "runtime_s": q.get("runtime_s"), "reason": q.get("reason")})
     return rows
 
@@ -93,15 +94,17 @@ def passes_markdown(first: list[dict], last: list[dict]) -> str:
     cell = lambda r: "" if r is None else (f"{_fmt(r['ate_se3_cm'])} / {_fmt(r['ate_sim3_cm'])} / "  # noqa: E731
                                           f"{_fmt(r['rot_err_mean_deg'])}" + ("" if r["success"] else " (fail)"))
     by_seq = {r["sequence"]: r for r in last}
-    lines = ["| sequence | pass 0: ATE SE(3) / Sim(3) cm / rot deg | pass 1 | pass 1 - pass 0 SE(3) cm |",
-             "|---|---|---|---|"]
+    lines = ["| sequence | pass 0: ATE SE(3) / Sim(3) cm / rot deg | pass 1 | pass 1 - pass 0 SE(3) cm | pass 1 kept |",
+             "|---|---|---|---|---|"]
     for r in first:
         other = by_seq.get(r["sequence"])
         diff = "" if other is None or other["ate_se3_cm"] is None or r["ate_se3_cm"] is None else \
             f"{other['ate_se3_cm'] - r['ate_se3_cm']:+.2f}"
-        lines.append(f"| {r['sequence']} | {cell(r)} | {cell(other)} | {diff} |")
+        source = None if other is None else other.get("poses_from_pass")
+        kept = "" if source is None else ("its own poses" if source == 1 else f"pass {source}'s poses")
+        lines.append(f"| {r['sequence']} | {cell(r)} | {cell(other)} | {diff} | {kept} |")
     ok = [sum(bool(r["success"]) for r in rows) for rows in (first, last)]
-    lines.append(f"| successes | {ok[0]}/{len(first)} | {ok[1]}/{len(last)} | |")
+    lines.append(f"| successes | {ok[0]}/{len(first)} | {ok[1]}/{len(last)} | | |")
     return "\n".join(lines) + "\n"
 
 
@@ -115,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--height", type=int, default=None)
     parser.add_argument("--families", default=None, help="comma-separated (default: all)")
     parser.add_argument("--no-real", action="store_true", help="skip the real TUM sample")
+    parser.add_argument("--seed", type=int, default=SEED, help=f"first seed of the rendered suite (default {SEED})")
     parser.add_argument("--args", default="", help="extra annotate arguments, e.g. '--backend syncmatch'")
     args = parser.parse_args(argv)
     frames = args.frames or (40 if args.quick else 150)
@@ -126,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     backend = extra[extra.index("--backend") + 1] if "--backend" in extra else "rootsift"
     label = f"{backend}-pass0"
     pass1 = f"{backend}-pass1"  # the learned backend fine-tunes and runs a second pass
-    render_suite(work / "suite", frames, width, height, families)
+    render_suite(work / "suite", frames, width, height, families, args.seed)
     runs = [work / "run_suite"]
     seconds = annotate(work / "suite", work / "run_suite", "folder", extra)
     print(f"suite annotated in {seconds:.0f} s")
@@ -142,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
         rows = tuned
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "accuracy.md").write_text(f"{width}x{height}, {frames} frames per family (long_loop x3)\n\n" + text)
+    (args.out / "accuracy.md").write_text(f"{width}x{height}, {frames} frames per family (long_loop x3), "
+                                          f"seeds from {args.seed}\n\n" + text)
     with open(args.out / "accuracy.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()

@@ -160,6 +160,9 @@ QUALITY = pa.schema(
         pa.field("depth_agreement", pa.float64()),  # median dense depth consistency of frames apart (0-1)
         pa.field("refinement", pa.string()),  # what refinement was kept, e.g. "bundle" or "none"
         pa.field("refinement_gain", pa.float64()),  # held-out residual before / after (> 1 = helped)
+        pa.field("poses_from_pass", pa.int16()),  # the pass whose poses were kept (a later pass may keep earlier ones)
+        pa.field("depth_residual", pa.float64()),  # dense depth residual of the kept poses (pass choice; pass >= 1)
+        pa.field("depth_residual_rejected", pa.float64()),  # ... of the other pass's poses
         pa.field("runtime_s", pa.float64()),
         pa.field("likely_failed", pa.bool_(), nullable=False),
         pa.field("reason", pa.string()),  # why it is likely failed; null otherwise
@@ -193,7 +196,8 @@ CHECKPOINTS = pa.schema(
 
 #: Nullable columns added to a kind within the current schema version: files written before read them as
 #: null instead of being refused (a full version bump would make every run directory re-ingest).
-ADDED_COLUMNS: dict[str, frozenset[str]] = {"quality": frozenset({"depth_agreement"})}
+ADDED_COLUMNS: dict[str, frozenset[str]] = {
+    "quality": frozenset({"depth_agreement", "poses_from_pass", "depth_residual", "depth_residual_rejected"})}
 
 #: Every manifest kind by name. Later stages register theirs with :func:`register_schema`.
 SCHEMAS: dict[str, pa.Schema] = {

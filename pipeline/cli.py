@@ -514,9 +514,11 @@ def _print_quality(ctx: RunContext, labels: list[str]) -> None:
                 continue
             row = read_manifest(path, "quality").to_pylist()[0]
             verdict = f"LIKELY FAILED ({row['reason']})" if row["likely_failed"] else "looks ok"
-            log.info("quality %s %s: %s; %d/%d frames registered, %d loops, refinement %s, %.1f s",
+            source = row.get("poses_from_pass")
+            kept = f", poses of pass {source}" if source is not None and source != row["pass"] else ""
+            log.info("quality %s %s: %s; %d/%d frames registered, %d loops, refinement %s%s, %.1f s",
                      label, sequence, verdict, row["num_frames"] - row["frames_interpolated"], row["num_frames"],
-                     row["loops_accepted"], row["refinement"], row["runtime_s"] or 0.0)
+                     row["loops_accepted"], row["refinement"], kept, row["runtime_s"] or 0.0)
 
 
 def _stage_command(stage: str):  # noqa: ANN202 - builds one typer command per estimator stage

@@ -21,6 +21,7 @@ from stages.evaluate import EvaluateConfig
 from stages.features import FeatureConfig
 from stages.ingest import DownloadConfig, IngestConfig
 from stages.match import MatchStageConfig
+from stages.refine.pass_choice import PassChoiceConfig
 from stages.refine.quality import QualityConfig
 from stages.refine.refine import RefineConfig
 from stages.sync import SyncStageConfig
@@ -80,6 +81,7 @@ class EstimateConfig:
     sync: SyncStageConfig = field(default_factory=SyncStageConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     quality: QualityConfig = field(default_factory=QualityConfig)
+    pass_choice: PassChoiceConfig = field(default_factory=PassChoiceConfig)
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
 
 

@@ -25,6 +25,7 @@ from stages.common.registration import PairRegistration, pair_rows
 from stages.features import extract_sequence
 from stages.match import match_sequence
 from stages.refine.consistency import depth_agreement
+from stages.refine.pass_choice import choose_pass
 from stages.refine.refine import refine_sequence
 from stages.sync import synchronize_sequence
 
@@ -210,12 +211,15 @@ class RefineStep(EstimatorStep):
     upstream = "sync"
 
     def settings(self) -> Any:
-        return {"refine": self.conf.refine, "quality": self.conf.quality}
+        return {"refine": self.conf.refine, "quality": self.conf.quality, "pass_choice": self.conf.pass_choice}
 
     def unit(self, sequence: str) -> Unit:
         layout = self.ctx.layout
         inputs = {"sync": manifest_fingerprint(layout.sync_poses(self.label, sequence)),
                   "pairs": manifest_fingerprint(layout.pairs(self.label, "sync", sequence))}
+        previous = self._previous_pass(sequence)
+        if previous is not None:
+            inputs["previous_pass"] = manifest_fingerprint(layout.poses(previous, sequence))
 
         def work(fp: str) -> UnitResult:
             start = time.perf_counter()
@@ -237,24 +241,58 @@ class RefineStep(EstimatorStep):
                 float(read_metadata(p).get("runtime_s", 0.0)) for p in (
                     layout.features(self.label, sequence), layout.pairs(self.label, "match", sequence),
                     layout.sync_poses(self.label, sequence)))
-            rows = pose_rows(sequence, frames.column("index").to_numpy(), frames.column("timestamp").to_numpy(),
-                             orthonormalize(outcome.world_from_cam), self.conf.features.backend, self.pass_,
-                             synced.column("confidence").to_numpy(), kinds)
+            world_from_cam = orthonormalize(outcome.world_from_cam)
+            confidence = synced.column("confidence").to_numpy()
             stats = json.loads(read_metadata(layout.sync_poses(self.label, sequence)).get("stats", "{}"))
             stats["depth_agreement"] = depth_agreement(frames.to_pylist(), outcome.world_from_cam, registered,
                                                        gap=self.conf.quality.agreement_gap)
             quality = self.conf.quality.judge(stats)
             quality_row = {"sequence": sequence, "method": self.conf.features.backend, "pass": self.pass_,
                            **{k: stats.get(k) for k in QUALITY_FROM_SYNC}, "depth_agreement": stats["depth_agreement"],
-                           "refinement": outcome.kept,
-                           "refinement_gain": outcome.gain, "runtime_s": runtime, **quality}
+                           "refinement": outcome.kept, "refinement_gain": outcome.gain,
+                           "poses_from_pass": self.pass_, "runtime_s": runtime, **quality}
+            choice_note = ""
+            earlier = read_manifest(layout.poses(previous, sequence), "poses") if previous is not None else None
+            if earlier is not None and earlier.num_rows != frames.num_rows:
+                log.warning("%s: pass %d has %d poses for %d frames; not compared with pass %d", sequence,
+                            self.pass_ - 1, earlier.num_rows, frames.num_rows, self.pass_)
+                earlier = None
+            if earlier is not None:
+                earlier_poses, _ = column_to_matrices(earlier.column("world_from_cam"))
+                choice = choose_pass(frames.to_pylist(), world_from_cam, earlier_poses, self.conf.pass_choice)
+                if choice.keep_new:
+                    quality_row.update(depth_residual=choice.residual_new,
+                                       depth_residual_rejected=choice.residual_previous)
+                else:  # carry the earlier pass's poses and verdict forward
+                    earlier_quality = read_manifest(layout.quality(previous, sequence), "quality").to_pylist()[0]
+                    source_pass = earlier_quality.get("poses_from_pass")
+                    quality_row = {**earlier_quality, "pass": self.pass_, "runtime_s": runtime,
+                                   "poses_from_pass": self.pass_ - 1 if source_pass is None else source_pass,
+                                   "depth_residual": choice.residual_previous,
+                                   "depth_residual_rejected": choice.residual_new}
+                    world_from_cam, kinds = earlier_poses, earlier.column("pose_kind").to_pylist()
+                    confidence = earlier.column("confidence").to_numpy()
+                    quality = {k: quality_row[k] for k in ("likely_failed", "reason")}
+                    choice_note = (f"; kept pass {quality_row['poses_from_pass']}'s poses (depth residual "
+                                   f"{choice.residual_previous:.4f} vs {choice.residual_new:.4f}, t "
+                                   f"{choice.t_statistic if choice.t_statistic is not None else float('nan'):+.2f})")
+            rows = pose_rows(sequence, frames.column("index").to_numpy(), frames.column("timestamp").to_numpy(),
+                             world_from_cam, self.conf.features.backend, self.pass_, confidence, kinds)
             quality_path = write_manifest("quality", [quality_row], layout.quality(self.label, sequence), {"fingerprint": fp})
             path = write_manifest("poses", rows, layout.poses(self.label, sequence),
                                   {"fingerprint": fp, "runtime_s": f"{runtime:.3f}"})
             flag = f"; likely failed: {quality['reason']}" if quality["likely_failed"] else ""
-            return UnitResult([quality_path, path], f"refinement {outcome.kept}{flag}")
+            return UnitResult([quality_path, path], f"refinement {outcome.kept}{choice_note}{flag}")
 
         return self.make_unit(sequence, inputs, work)
+
+    def _previous_pass(self, sequence: str) -> str | None:
+        """The label of the pass before this one when its poses exist and pass choice is on, else None."""
+        if self.pass_ == 0 or not self.conf.pass_choice.enabled:
+            return None
+        label = estimate_label(self.conf.features.backend, self.pass_ - 1)
+        paths = (self.ctx.layout.poses(label, sequence), self.ctx.layout.quality(label, sequence))
+        return label if all(p.exists() for p in paths) else None
 
 
 QUALITY_FROM_SYNC = ("num_frames", "min_pairs", "share_with_min_pairs", "median_residual_m", "median_residual_deg",

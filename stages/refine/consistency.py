@@ -5,7 +5,8 @@ witness. For frames ``gap`` apart, frame j's depth pixels are lifted, moved into
 estimated poses and projected; where camera i sees them and measured a depth, the two depths should agree.
 A right trajectory makes most of them agree (up to occlusions and sensor noise); a trajectory whose
 motion is wrong (too short, rotated, slid) does not, once the frames are far enough apart for the error to
-show. The median agreement over the sequence's frame pairs goes into the quality verdict.
+show. The median agreement over the sequence's frame pairs goes into the quality verdict; a continuous
+residual over several gaps compares two passes of the estimator (:mod:`stages.refine.pass_choice`).
 """
 
 from __future__ import annotations
@@ -17,10 +18,10 @@ import numpy as np
 from stages.common.rgbd import Camera, depth_grid, load_depth
 
 
-def pair_agreement(depth_i: np.ndarray, depth_j: np.ndarray, camera: Camera, cam_i_from_cam_j: np.ndarray,
-                   samples: int = 3000, relative_tolerance: float = 0.03, min_visible: float = 0.2) -> float | None:
-    """Share of frame j's depth pixels that land in frame i with a depth within ``relative_tolerance`` (+1 cm)
-    of frame i's measurement; None when fewer than ``min_visible`` of them land where i measured depth.
+def warped_depths(depth_i: np.ndarray, depth_j: np.ndarray, camera: Camera, cam_i_from_cam_j: np.ndarray,
+                  samples: int = 3000, min_visible: float = 0.2) -> tuple[np.ndarray, np.ndarray] | None:
+    """Frame j's depth pixels moved into camera i: (predicted depth [V], depth i measured there [V]) for
+    the V that land where i measured depth; None when fewer than ``min_visible`` of them (or < 50) do.
 
     depth_i, depth_j: [H x W] metres (0 = invalid); cam_i_from_cam_j: [4 x 4]."""
     pixels, z = depth_grid(depth_j, samples)
@@ -37,9 +38,20 @@ def pair_agreement(depth_i: np.ndarray, depth_j: np.ndarray, camera: Camera, cam
     visible = inside & (measured > 0)
     if visible.sum() < min_visible * len(z):
         return None
-    predicted = points[visible, 2]
-    agree = np.abs(predicted - measured[visible]) < relative_tolerance * measured[visible] + 0.01
-    return float(agree.mean())
+    return points[visible, 2], measured[visible]
+
+
+def pair_agreement(depth_i: np.ndarray, depth_j: np.ndarray, camera: Camera, cam_i_from_cam_j: np.ndarray,
+                   samples: int = 3000, relative_tolerance: float = 0.03, min_visible: float = 0.2) -> float | None:
+    """Share of frame j's depth pixels that land in frame i with a depth within ``relative_tolerance`` (+1 cm)
+    of frame i's measurement; None when fewer than ``min_visible`` of them land where i measured depth.
+
+    depth_i, depth_j: [H x W] metres (0 = invalid); cam_i_from_cam_j: [4 x 4]."""
+    warped = warped_depths(depth_i, depth_j, camera, cam_i_from_cam_j, samples, min_visible)
+    if warped is None:
+        return None
+    predicted, measured = warped
+    return float((np.abs(predicted - measured) < relative_tolerance * measured + 0.01).mean())
 
 
 def depth_agreement(frames: list[dict[str, Any]], world_from_cam: np.ndarray, registered: np.ndarray,
@@ -63,3 +75,41 @@ def depth_agreement(frames: list[dict[str, Any]], world_from_cam: np.ndarray, re
         if value is not None:
             values.append(value)
     return float(np.median(values)) if values else None
+
+
+def pair_residuals(frames: list[dict[str, Any]], trajectories: list[np.ndarray], gaps: tuple[int, ...] = (5, 10, 20),
+                   pairs_per_gap: int = 40, samples: int = 3000, cap: float = 0.05) -> np.ndarray:
+    """[T x P] for T trajectories [N x 4 x 4] (world_from_cam) of the same frames: per frame pair, the mean
+    relative depth disagreement |predicted - measured| / measured, each pixel's capped at ``cap``
+    (occlusions and outliers count once, not without bound), over up to ``pairs_per_gap`` evenly spread
+    frame pairs (i, i + gap) per gap; the same pairs for every trajectory (a pair one trajectory moves out
+    of view scores ``cap`` there; pairs no trajectory overlaps are left out, so P may be 0).
+
+    A score for comparing trajectories of the same frames (lower is better). It reads the depth maps only,
+    so it does not favour the features a trajectory came from; it does favour trajectories that align the
+    depth maps themselves (depth ICP) where depth and colour disagree, so it is meant for two passes of one
+    method, not for ranking methods."""
+    n = len(frames)
+    columns = []
+    for gap in gaps:
+        if gap >= n:
+            continue
+        for i in np.unique(np.linspace(0, n - gap - 1, pairs_per_gap).astype(int)):
+            i, j = int(i), int(i) + gap
+            depth_i, depth_j, camera = load_depth(frames[i]), load_depth(frames[j]), Camera.from_row(frames[i])
+            pair: list[float | None] = []
+            for world_from_cam in trajectories:
+                relative = np.linalg.inv(world_from_cam[i]) @ world_from_cam[j]
+                warped = warped_depths(depth_i, depth_j, camera, relative, samples)
+                pair.append(None if warped is None else
+                            float(np.minimum(np.abs(warped[0] - warped[1]) / warped[1], cap).mean()))
+            if any(v is not None for v in pair):
+                columns.append([cap if v is None else v for v in pair])
+    return np.array(columns, dtype=np.float64).reshape(-1, len(trajectories)).T
+
+
+def depth_residuals(frames: list[dict[str, Any]], trajectories: list[np.ndarray], gaps: tuple[int, ...] = (5, 10, 20),
+                    pairs_per_gap: int = 40, samples: int = 3000, cap: float = 0.05) -> list[float | None]:
+    """The mean of :func:`pair_residuals` per trajectory; None when no pair overlaps under any."""
+    table = pair_residuals(frames, trajectories, gaps, pairs_per_gap, samples, cap)
+    return [float(row.mean()) if row.size else None for row in table]
