@@ -41,6 +41,9 @@ class RefineConfig:
     holdout_fraction: float = 0.15
     min_gain: float = 0.02
     check: str = "both"
+    max_step_change_m: float = 0.05  # between consecutive registered frames: the refinement may change the
+    max_step_change_ratio: float = 0.5  # relative translation by at most this (+ this share of the step)
+    max_step_change_deg: float = 5.0  # and the relative rotation by at most this
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -57,6 +60,25 @@ class RefineOutcome:
     gain: float | None  # held-aside error before / after (None when not measured)
     before: float | None
     after: float | None
+
+
+def largest_step_change(before: np.ndarray, after: np.ndarray, registered: np.ndarray, config: RefineConfig
+                        ) -> str | None:
+    """Why ``after`` [N x 4 x 4] is not a small correction of ``before`` (world_from_cam) between consecutive
+    registered frames, or None when it is. A frame the bundle adjustment constrains weakly can be thrown
+    far away (its few residuals all land in the robust loss's flat tail) while the held-aside tracks,
+    scored by their median, barely notice; correcting depth bias or drift changes each step by little."""
+    idx = np.flatnonzero(registered)
+    for a, b in zip(idx[:-1], idx[1:]):
+        step_before = np.linalg.inv(before[a]) @ before[b]
+        step_after = np.linalg.inv(after[a]) @ after[b]
+        moved = float(np.linalg.norm(step_after[:3, 3] - step_before[:3, 3]))
+        limit = config.max_step_change_m + config.max_step_change_ratio * float(np.linalg.norm(step_before[:3, 3]))
+        cos = (np.trace(step_before[:3, :3].T @ step_after[:3, :3]) - 1.0) / 2.0
+        turned = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+        if moved > limit or turned > config.max_step_change_deg:
+            return f"the step from frame {a} to {b} by {moved:.3f} m / {turned:.1f} deg"
+    return None
 
 
 def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.ndarray, world_from_cam: np.ndarray,
@@ -92,6 +114,10 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
         log.warning("bundle adjustment produced non-finite poses; kept the synchronized ones")
         return RefineOutcome(world_from_cam, "none", None, before, None)
     refined = interpolate_missing(refined, timestamps, registered)
+    jump = largest_step_change(world_from_cam, refined, registered, config)
+    if jump is not None:
+        log.warning("bundle adjustment moved %s; kept the synchronized poses", jump)
+        return RefineOutcome(world_from_cam, "none", None, None, None)
     after = score(refined)
     used = ~np.isnan(before) | ~np.isnan(after)
     keep = bool(used.any()) and bool(np.all(after[used] < before[used] * (1.0 - config.min_gain)))
