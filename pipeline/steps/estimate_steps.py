@@ -244,7 +244,8 @@ class RefineStep(EstimatorStep):
             world_from_cam = orthonormalize(outcome.world_from_cam)
             confidence = synced.column("confidence").to_numpy()
             stats = json.loads(read_metadata(layout.sync_poses(self.label, sequence)).get("stats", "{}"))
-            stats["depth_agreement"] = depth_agreement(frames.to_pylist(), outcome.world_from_cam, registered,
+            frame_rows = frames.to_pylist()
+            stats["depth_agreement"] = depth_agreement(frame_rows, outcome.world_from_cam, registered,
                                                        gap=self.conf.quality.agreement_gap)
             quality = self.conf.quality.judge(stats)
             quality_row = {"sequence": sequence, "method": self.conf.features.backend, "pass": self.pass_,
@@ -259,7 +260,7 @@ class RefineStep(EstimatorStep):
                 earlier = None
             if earlier is not None:
                 earlier_poses, _ = column_to_matrices(earlier.column("world_from_cam"))
-                choice = choose_pass(frames.to_pylist(), world_from_cam, earlier_poses, self.conf.pass_choice)
+                choice = choose_pass(frame_rows, world_from_cam, earlier_poses, self.conf.pass_choice)
                 if choice.keep_new:
                     quality_row.update(depth_residual=choice.residual_new,
                                        depth_residual_rejected=choice.residual_previous)
@@ -275,7 +276,7 @@ class RefineStep(EstimatorStep):
                     quality = {k: quality_row[k] for k in ("likely_failed", "reason")}
                     choice_note = (f"; kept pass {quality_row['poses_from_pass']}'s poses (depth residual "
                                    f"{choice.residual_previous:.4f} vs {choice.residual_new:.4f}, t "
-                                   f"{choice.t_statistic if choice.t_statistic is not None else float('nan'):+.2f})")
+                                   f"{choice.t_statistic:+.2f})")  # set whenever pass k - 1 is kept
             rows = pose_rows(sequence, frames.column("index").to_numpy(), frames.column("timestamp").to_numpy(),
                              world_from_cam, self.conf.features.backend, self.pass_, confidence, kinds)
             quality_path = write_manifest("quality", [quality_row], layout.quality(self.label, sequence), {"fingerprint": fp})

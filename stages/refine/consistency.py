@@ -107,9 +107,3 @@ def pair_residuals(frames: list[dict[str, Any]], trajectories: list[np.ndarray],
                 columns.append([cap if v is None else v for v in pair])
     return np.array(columns, dtype=np.float64).reshape(-1, len(trajectories)).T
 
-
-def depth_residuals(frames: list[dict[str, Any]], trajectories: list[np.ndarray], gaps: tuple[int, ...] = (5, 10, 20),
-                    pairs_per_gap: int = 40, samples: int = 3000, cap: float = 0.05) -> list[float | None]:
-    """The mean of :func:`pair_residuals` per trajectory; None when no pair overlaps under any."""
-    table = pair_residuals(frames, trajectories, gaps, pairs_per_gap, samples, cap)
-    return [float(row.mean()) if row.size else None for row in table]

@@ -2,7 +2,7 @@
 
 Fine-tuned features (pass k) do not always give a better trajectory than the features they were tuned
 from (pass k - 1). The two trajectories of a sequence are compared on the dense depth residual of
-:func:`stages.refine.consistency.depth_residuals` (the same frame pairs for both; depth maps only, so it
+:func:`stages.refine.consistency.pair_residuals` (the same frame pairs for both; depth maps only, so it
 favours neither set of features); pass k's own poses are kept only when they lower it by at least
 ``min_gain`` (relative) *and* the drop is consistent over the frame pairs (a paired t statistic of the
 per-pair differences at or below ``-min_t``: a few pairs that one trajectory happens to fit much better

@@ -16,7 +16,7 @@ from pipeline.context import RunContext
 from pipeline.runner import run_stage
 from pipeline.steps import IngestStep
 from pipeline.steps.estimate_steps import estimator_steps
-from stages.refine.consistency import depth_residuals
+from stages.refine.consistency import pair_residuals
 from stages.refine.pass_choice import PassChoiceConfig, choose_pass
 
 from .conftest import render
@@ -31,8 +31,9 @@ def _stretched(truth: np.ndarray, factor: float) -> np.ndarray:
 def test_the_true_trajectory_has_the_lowest_depth_residual(easy_frames: pa.Table) -> None:
     rows = easy_frames.to_pylist()
     truth, _ = column_to_matrices(easy_frames.column("gt_world_from_cam"))
-    right, short, long_ = depth_residuals(rows, [truth, _stretched(truth, 0.9), _stretched(truth, 1.1)], gaps=(4, 8))
-    assert right is not None and short is not None and long_ is not None
+    table = pair_residuals(rows, [truth, _stretched(truth, 0.9), _stretched(truth, 1.1)], gaps=(4, 8))
+    assert table.shape[0] == 3 and table.shape[1] > 0
+    right, short, long_ = table.mean(axis=1)
     assert right < short and right < long_, (right, short, long_)
 
 
@@ -41,9 +42,10 @@ def test_a_trajectory_that_moves_frames_out_of_view_scores_the_cap(easy_frames: 
     truth, _ = column_to_matrices(easy_frames.column("gt_world_from_cam"))
     away = truth.copy()
     away[0, :3, 3] += np.array([0.0, 0.0, 50.0])  # frame 0 far away: its pair sees nothing of the other frame
-    (right, gone), (alone,) = depth_residuals(rows, [truth, away], gaps=(4,)), depth_residuals(rows[:1], [truth[:1]])
-    assert alone is None  # nothing overlaps at all: no score
-    assert right is not None and gone is not None and gone > right  # the lost pair counts against it
+    table, alone = pair_residuals(rows, [truth, away], gaps=(4,)), pair_residuals(rows[:1], [truth[:1]])
+    assert alone.size == 0  # nothing overlaps at all: no score
+    right, gone = table.mean(axis=1)
+    assert table.shape[1] > 0 and gone > right  # the lost pair counts against it
 
 
 def test_the_later_pass_is_kept_only_when_it_is_better(easy_frames: pa.Table) -> None:
