@@ -80,6 +80,17 @@ class SensorConfig:
     Colour: read noise and shot noise (linear units), auto exposure (``auto_exposure`` adaptation rate
     per frame, 0 fixes the exposure) with random drift ``exposure_jitter`` (log-gain std per second),
     motion blur over ``exposure_time_s`` of camera motion (0 disables).
+
+    Real-sensor effects (all off by default, so older configs render byte-identically):
+    ``depth_scale`` multiplies every measured depth (a depth-unit / baseline calibration error);
+    ``depth_time_offset_s`` measures depth at frame time + offset while both files carry the frame's
+    timestamp (unsynchronised colour and depth clocks); ``rolling_shutter_s`` is the colour readout time
+    from the top row to the bottom row, row v seen at t + (v / (H - 1) - 0.5) * rolling_shutter_s (the
+    middle row at the timestamp, where the ground-truth pose is); ``depth_distortion_radial_px`` and
+    ``depth_distortion_field_px`` add a fixed per-sensor disparity bias (in sensor pixels, like
+    structured-light sensors' residual lens / pattern distortion): radial (this value at the image corners,
+    growing with r^2) plus a smooth low-frequency field of this standard deviation; a disparity bias
+    becomes a depth error growing with z^2 (needs ``baseline_m`` > 0).
     """
 
     depth_noise_base_m: float = 0.0005
@@ -105,6 +116,29 @@ class SensorConfig:
     # colour pixel grid as if both were one camera.
     depth_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     depth_offset_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    depth_scale: float = 1.0
+    depth_time_offset_s: float = 0.0
+    rolling_shutter_s: float = 0.0
+    depth_distortion_radial_px: float = 0.0
+    depth_distortion_field_px: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.depth_scale > 0:
+            raise ValueError(f"SensorConfig: depth_scale must be > 0, got {self.depth_scale}")
+        if not self.rolling_shutter_s >= 0:
+            raise ValueError(f"SensorConfig: rolling_shutter_s must be >= 0, got {self.rolling_shutter_s}")
+        if abs(self.depth_time_offset_s) > 1.0:
+            raise ValueError(f"SensorConfig: depth_time_offset_s must be within 1 s, got {self.depth_time_offset_s}")
+        if self.depth_distortion_field_px < 0:
+            raise ValueError(f"SensorConfig: depth_distortion_field_px must be >= 0, got {self.depth_distortion_field_px}")
+        if (self.depth_distortion_radial_px or self.depth_distortion_field_px) and not (
+                self.baseline_m > 0 and self.sensor_focal_px > 0):
+            raise ValueError("SensorConfig: a depth distortion (disparity bias) needs baseline_m > 0 and sensor_focal_px > 0")
+
+    @property
+    def has_distortion(self) -> bool:
+        """Whether a fixed disparity bias field is applied to the depth."""
+        return bool(self.depth_distortion_radial_px or self.depth_distortion_field_px)
 
     @classmethod
     def ideal(cls) -> "SensorConfig":
