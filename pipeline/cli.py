@@ -567,10 +567,12 @@ def synth(
     verbose: VerboseOpt = False,
 ) -> None:
     """Render synthetic RGB-D sequences with exact ground truth (the demo data and the difficulty suite)."""
-    from stages.synth import FAMILIES, SynthOutputError, family_config, write_sequences, write_suite
+    from stages.synth import BASE_FAMILIES, FAMILIES, SynthOutputError, family_config, is_family, write_sequences, write_suite
 
     if list_families:
+        extra = [f"real_{f}" for f in BASE_FAMILIES if f"real_{f}" not in FAMILIES]
         typer.echo("\n".join(FAMILIES))
+        typer.echo("also (not in --suite): " + ", ".join(extra))
         return
     if out is None:
         raise _fail("pass --out DIR")
@@ -584,8 +586,8 @@ def synth(
     setup_logging(verbose, out / ".logs")
     if suite and (family != "easy" or prefix is not None):
         raise _fail("--family and --prefix make a non-suite set; --suite writes every family with its own name")
-    if not suite and family not in FAMILIES:
-        raise _fail(f"--family {family!r}: unknown; choose from {', '.join(FAMILIES)}")
+    if not suite and not is_family(family):
+        raise _fail(f"--family {family!r}: unknown; choose from {', '.join(FAMILIES)} or real_<family> (see --list-families)")
     try:
         if suite:
             paths = write_suite(out, seed=seed, per_family=count, num_frames=frames, width=width, height=height,

@@ -6,7 +6,7 @@ ETH3D sequences fail; and the small embedded demo dataset.
 """
 
 from .config import SceneConfig, SensorConfig, SynthConfig, TrajectoryConfig, config_from_dict, config_to_dict
-from .families import FAMILIES, family_config
+from .families import BASE_FAMILIES, FAMILIES, REAL_LIKE, family_config, is_family, real_like
 from .writer import (
     DATASET_LIST,
     DEMO_SEQUENCES,
@@ -15,6 +15,8 @@ from .writer import (
     demo_configs,
     frame_timestamps,
     prepare_sequence,
+    read_sensor_truth,
+    sensor_truth,
     write_demo,
     write_sequence,
     write_sequences,
@@ -22,9 +24,11 @@ from .writer import (
 )
 
 __all__ = [
+    "BASE_FAMILIES",
     "DATASET_LIST",
     "DEMO_SEQUENCES",
     "FAMILIES",
+    "REAL_LIKE",
     "SYNTH_VERSION",
     "SceneConfig",
     "SensorConfig",
@@ -35,6 +39,10 @@ __all__ = [
     "config_to_dict",
     "demo_configs",
     "family_config",
+    "is_family",
+    "real_like",
+    "read_sensor_truth",
+    "sensor_truth",
     "frame_timestamps",
     "prepare_sequence",
     "write_demo",

@@ -68,19 +68,33 @@ class Renderer:
         self.rays_cam = pixel_rays(intrinsics, width, height).reshape(-1, 3).astype(np.float32)
 
     def cast(self, world_from_cam: np.ndarray) -> dict[str, np.ndarray]:
-        """Raw hits for a pose [4 x 4]: t_hit (= z-depth), geometry_ids, primitive_ids, primitive_uvs,
-        primitive_normals, plus the world ray directions ``dirs`` [H*W x 3] (float32)."""
-        R = world_from_cam[:3, :3].astype(np.float32)
+        """Raw hits for a pose [4 x 4], or one pose per image row [H x 4 x 4] (a rolling shutter):
+        t_hit (= z-depth), geometry_ids, primitive_ids, primitive_uvs, primitive_normals, plus the world
+        ray directions ``dirs`` and origins ``origins`` [H*W x 3] (float32)."""
         rays = np.empty((len(self.rays_cam), 6), dtype=np.float32)
-        rays[:, :3] = world_from_cam[:3, 3].astype(np.float32)
-        rays[:, 3:] = rotate(R, self.rays_cam)
+        if world_from_cam.ndim == 3:
+            if world_from_cam.shape != (self.height, 4, 4):
+                raise ValueError(f"per-row poses must be [{self.height} x 4 x 4], got {world_from_cam.shape}")
+            R = world_from_cam[:, :3, :3].astype(np.float32)
+            cam = self.rays_cam.reshape(self.height, self.width, 3)
+            rays[:, :3] = np.repeat(world_from_cam[:, :3, 3].astype(np.float32), self.width, axis=0)
+            rays[:, 3:] = np.einsum("hij,hwj->hwi", R, cam).reshape(-1, 3)
+        else:
+            R = world_from_cam[:3, :3].astype(np.float32)
+            rays[:, :3] = world_from_cam[:3, 3].astype(np.float32)
+            rays[:, 3:] = rotate(R, self.rays_cam)
         hits = self.scene.raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays))
         out = {k: v.numpy() for k, v in hits.items()}
         out["dirs"] = rays[:, 3:]
+        out["origins"] = rays[:, :3]
         return out
 
     def render(self, world_from_cam: np.ndarray, light_scale: np.ndarray | None = None) -> RenderedFrame:
-        """Render the view of camera ``world_from_cam`` [4 x 4] with lights scaled by ``light_scale`` [L]."""
+        """Render the view of camera ``world_from_cam`` [4 x 4] with lights scaled by ``light_scale`` [L].
+
+        ``world_from_cam`` may also be [H x 4 x 4], one pose per image row (a rolling-shutter image); the
+        depth is then each pixel's z-depth in its own row's camera.
+        """
         H, W = self.height, self.width
         n_pix = H * W
         hits = self.cast(world_from_cam)
@@ -94,8 +108,11 @@ class Renderer:
         obj[idx] = self.scene.geometry_to_object[pick(gid)]
         dirs = pick(hits["dirs"])
         depth = pick(t_hit)
-        origin = world_from_cam[:3, 3].astype(np.float32)
-        points = origin[None] + depth[:, None] * dirs
+        if world_from_cam.ndim == 3:
+            points = pick(hits["origins"]) + depth[:, None] * dirs
+        else:
+            origin = world_from_cam[:3, 3].astype(np.float32)
+            points = origin[None] + depth[:, None] * dirs
         ray_unit = dirs / np.sqrt(_dot(dirs, dirs))[:, None]
         face_n = pick(hits["primitive_normals"]).astype(np.float32)
         face_n *= -np.sign(_dot(face_n, ray_unit) + 1e-12)[:, None]  # face the camera

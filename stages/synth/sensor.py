@@ -30,13 +30,43 @@ def depth_to_png_units(depth_m: np.ndarray) -> np.ndarray:
     return units.astype(np.uint16)
 
 
-def depth_sensor(frame: RenderedFrame, config: SensorConfig, focal_px: float, rng: np.random.Generator) -> np.ndarray:
+def disparity_bias(config: SensorConfig, width: int, height: int, rng: np.random.Generator) -> np.ndarray | None:
+    """The sensor's fixed disparity bias [H x W] float64 in sensor pixels, or None without distortion.
+
+    radial: ``depth_distortion_radial_px`` * r^2 with r = 1 at the image corners; field: a sum of eight
+    plane waves of at most 1.5 cycles per image side with random directions and phases (drawn from
+    ``rng``, once per sequence), scaled to a standard deviation of ``depth_distortion_field_px``.
+    """
+    if not config.has_distortion:
+        return None
+    u, v = np.meshgrid((np.arange(width) + 0.5) / width - 0.5, (np.arange(height) + 0.5) / height - 0.5)
+    bias = config.depth_distortion_radial_px * (u * u + v * v) / 0.5
+    if config.depth_distortion_field_px > 0:
+        field = np.zeros_like(u)
+        for _ in range(8):
+            kx, ky = rng.uniform(-1.5, 1.5, size=2)
+            field += np.cos(2 * np.pi * (kx * u + ky * v) + rng.uniform(0, 2 * np.pi))
+        field -= field.mean()
+        bias = bias + field * (config.depth_distortion_field_px / max(float(field.std()), 1e-12))
+    return bias
+
+
+def depth_sensor(frame: RenderedFrame, config: SensorConfig, focal_px: float, rng: np.random.Generator,
+                 bias_px: np.ndarray | None = None) -> np.ndarray:
     """Measured depth [H x W] float32 metres (0 = missing) from the true z-depth of ``frame``.
 
-    ``focal_px`` is the output image's focal length (it scales the depth-edge test with resolution).
+    ``focal_px`` is the output image's focal length (it scales the depth-edge test with resolution);
+    ``bias_px`` [H x W] the sensor's fixed disparity bias (``disparity_bias``): depth fb / (fb / z + bias),
+    an error growing with z^2. ``depth_scale`` multiplies the result (after quantisation, like a wrong
+    depth unit or baseline).
     """
     z = frame.depth.astype(np.float64)
     valid = z > 0
+    if bias_px is not None:
+        fb = config.sensor_focal_px * config.baseline_m
+        disparity = np.where(valid, fb / np.maximum(z, 1e-6) + bias_px, 0.0)
+        z = np.where(disparity > 1e-6, fb / np.maximum(disparity, 1e-6), 0.0)
+        valid = z > 0
     sigma = config.depth_noise_base_m + config.depth_noise_quadratic * z * z
     if np.any(sigma > 0):
         z = z + rng.standard_normal(z.shape) * sigma
@@ -45,6 +75,8 @@ def depth_sensor(frame: RenderedFrame, config: SensorConfig, focal_px: float, rn
         disparity = np.where(z > 0, fb / np.maximum(z, 1e-6), 0.0)
         disparity = np.round(disparity / config.disparity_step_px) * config.disparity_step_px
         z = np.where(disparity > 0, fb / np.maximum(disparity, 1e-9), 0.0)
+    if config.depth_scale != 1.0:
+        z = z * config.depth_scale
     missing = ~valid | (z < config.min_range_m) | (z > config.max_range_m)
     if config.grazing_angle_deg < 90:
         # Certain loss beyond the angle, a probabilistic ramp over the 10 degrees before it.

@@ -38,7 +38,7 @@ from .families import FAMILIES, family_config
 from .lighting import LightSchedule
 from .render import Renderer, rotate
 from .scene import SynthScene, build_scene, draw_room_size
-from .sensor import ColorCamera, depth_sensor, depth_to_png_units
+from .sensor import ColorCamera, depth_sensor, depth_to_png_units, disparity_bias
 
 logger = logging.getLogger("syncpose.synth")
 
@@ -76,7 +76,43 @@ def frame_timestamps(config: SynthConfig) -> np.ndarray:
 
 
 def _record(config: SynthConfig, seed: int) -> dict[str, Any]:
-    return {"generator": "syncpose.synth", "version": SYNTH_VERSION, "seed": int(seed), "config": config_to_dict(config)}
+    return {"generator": "syncpose.synth", "version": SYNTH_VERSION, "seed": int(seed), "config": config_to_dict(config),
+            "sensor_truth": sensor_truth(config)}
+
+
+def sensor_truth(config: SynthConfig) -> dict[str, Any]:
+    """The true sensor calibration errors of a config, for checking a self-calibration against them.
+
+    colour_from_depth: [4 x 4] nested list (identity when colour and depth are one camera), with its
+    translation_m (norm) and rotation_deg (angle); depth_scale: measured / true depth;
+    depth_time_offset_s: depth time - colour time (the files carry the colour time);
+    rolling_shutter_s: colour readout time top to bottom row; depth_distortion_*: see SensorConfig.
+    """
+    sensor = config.sensor
+    offset = colour_from_depth(config)
+    offset = np.eye(4) if offset is None else offset
+    angle = float(np.degrees(np.linalg.norm(cv2.Rodrigues(offset[:3, :3])[0])))
+    return {
+        "colour_from_depth": offset.tolist(),
+        "colour_from_depth_translation_m": float(np.linalg.norm(offset[:3, 3])),
+        "colour_from_depth_rotation_deg": angle,
+        "depth_scale": float(sensor.depth_scale),
+        "depth_time_offset_s": float(sensor.depth_time_offset_s),
+        "rolling_shutter_s": float(sensor.rolling_shutter_s),
+        "depth_distortion_radial_px": float(sensor.depth_distortion_radial_px),
+        "depth_distortion_field_px": float(sensor.depth_distortion_field_px),
+    }
+
+
+def read_sensor_truth(folder: Path) -> dict[str, Any]:
+    """``sensor_truth`` of a rendered sequence folder, from its synth.json (derived from the recorded
+    config, so folders written before the record carried it work too). Raises ValueError naming the file."""
+    marker = Path(folder) / MARKER
+    try:
+        record = json.loads(marker.read_text(encoding="utf-8"))
+        return sensor_truth(config_from_dict(record["config"]))
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise ValueError(f"{marker}: not a readable synthetic sequence record ({error})") from error
 
 
 def _same_record(path: Path, record: dict[str, Any]) -> bool | None:
@@ -172,12 +208,25 @@ def _render_into(folder: Path, config: SynthConfig, seed: int, name: str) -> Non
     (folder / "rgb").mkdir()
     (folder / "depth").mkdir()
     names = [f"{t:.6f}" for t in ts]
+    sensor = config.sensor
     depth_offset = colour_from_depth(config)
+    bias = disparity_bias(sensor, config.width, config.height, _rng(seed, 5))  # fixed per sensor
+    # Rows of a rolling-shutter image, relative to the frame time (the middle row at the timestamp).
+    row_times = (np.arange(config.height) / max(config.height - 1, 1) - 0.5) * sensor.rolling_shutter_s
+    own_depth_view = depth_offset is not None or sensor.depth_time_offset_s != 0 or sensor.rolling_shutter_s > 0
     for i in track(range(config.num_frames), description=f"Rendering {name}", total=config.num_frames):
-        frame = renderer.render(poses[i], schedule(float(rel[i])))
+        t_i = float(rel[i])
+        colour_pose = path.world_from_cam(t_i + row_times) if sensor.rolling_shutter_s > 0 else poses[i]
+        frame = renderer.render(colour_pose, schedule(t_i))
         rng_frame = _rng(seed, 4, i)
-        depth_frame = frame if depth_offset is None else renderer.render(poses[i] @ depth_offset, schedule(float(rel[i])))
-        depth = depth_sensor(depth_frame, config.sensor, K[0], rng_frame)
+        depth_frame = frame
+        if own_depth_view:  # depth from its own (global-shutter) camera, at its own time
+            t_depth = t_i + sensor.depth_time_offset_s
+            depth_pose = poses[i] if sensor.depth_time_offset_s == 0 else path.world_from_cam(np.array([t_depth]))[0]
+            if depth_offset is not None:
+                depth_pose = depth_pose @ depth_offset
+            depth_frame = renderer.render(depth_pose, schedule(t_depth))
+        depth = depth_sensor(depth_frame, sensor, K[0], rng_frame, bias)
 
         def project_at(points: np.ndarray, tau: float, t0: float = float(rel[i])) -> np.ndarray:
             return _project(path.world_from_cam(np.array([t0 + tau]))[0], K, points)
