@@ -24,9 +24,12 @@ from .geometry import (
 from .graph_sync import (
     RobustSyncConfig,
     RobustSyncResult,
+    BRIDGE_STEPS,
     bridge_components,
+    component_bridges,
     connected_components,
     pair_residuals,
+    place_components,
     robust_synchronize,
     synchronize_graph,
 )

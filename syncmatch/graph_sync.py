@@ -35,6 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
+from scipy.spatial.transform import Rotation
 import torch
 
 from .geometry import invert_transform, make_transform, project_to_so3, relative_transforms, rotation_error_deg
@@ -200,36 +201,23 @@ def pair_residuals(
     return rot, trans
 
 
-def bridge_components(
-    num_views: int,
-    pairs: torch.Tensor,
-    transforms: torch.Tensor,
-    confidence: torch.Tensor,
-    weak: float = 1e-3,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[tuple[int, int]]]:
-    """Join the components of a disconnected graph with weak identity edges.
+def component_bridges(
+    num_views: int, pairs: torch.Tensor, confidence: torch.Tensor
+) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """Components of the positive-confidence graph and the bridges that join them into a tree.
 
     Only components with at least two views take part (views without a positive-confidence edge
     are left for the caller to interpolate). Components are joined along a minimum spanning tree
     of their gaps in time (frame index), each bridge between the two nearest frames; for
-    components that do not interleave in time this joins consecutive components. A bridge is the
-    identity transform with confidence `weak` times the smallest positive confidence. In exact
-    least squares a single edge between two components changes neither one's internal geometry.
-    In `synchronize_graph` the rotation relaxation anchors a component only softly through a weak
-    bridge (~1e-4 deg here), and the default one-sided translation equations pass the far
-    component's net imbalance through the bridge (mm); `symmetric_translations=True` removes that.
+    components that do not interleave in time this joins consecutive components.
 
-    pairs: [E x 2], transforms: [E x 4 x 4], confidence: [E]
-    -> (pairs [E+B x 2], transforms [E+B x 4 x 4], confidence [E+B], bridges [(i, j), ...] with i < j)
+    pairs: [E x 2], confidence: [E] -> (labels [N] int64 (see `connected_components`), bridges
+    [(i, j), ...] with i < j, sorted)
     """
-    if not weak > 0:
-        raise ValueError(f"bridge_components: weak must be > 0, got {weak}")
-    canonical_edges(num_views, pairs, transforms, confidence)  # validates shapes, indices, confidences
     conf_np = confidence.detach().double().cpu().numpy()
     p = pairs.long().cpu().numpy()
     active = conf_np > 0
-    a, b = p[active, 0], p[active, 1]
-    labels = _components_np(num_views, a, b)
+    labels = _components_np(num_views, p[active, 0], p[active, 1])
     size = np.bincount(labels)
     frames = np.flatnonzero(size[labels] >= 2)  # sorted in time
     lab = labels[frames]
@@ -251,14 +239,134 @@ def bridge_components(
             if (int(lo[k]), int(hi[k])) in chosen:
                 bridges.append((int(frames[step[k]]), int(frames[step[k] + 1])))
         bridges.sort()
+    return labels, bridges
+
+
+def bridge_components(
+    num_views: int,
+    pairs: torch.Tensor,
+    transforms: torch.Tensor,
+    confidence: torch.Tensor,
+    weak: float = 1e-3,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[tuple[int, int]]]:
+    """Join the components of a disconnected graph with weak identity edges (for one joint solve).
+
+    The bridges are those of `component_bridges`. A bridge is the identity transform with
+    confidence `weak` times the smallest positive confidence. In exact least squares a single edge
+    between two components changes neither one's internal geometry. But in `synchronize_graph`
+    the rotation relaxation anchors a component only softly through a weak bridge, and the default
+    one-sided translation equations pass the far component's net imbalance through the bridge,
+    divided by the bridge's tiny weight: on inconsistent real registrations that carried a
+    component ~100 m away. Poses for export should come from `place_components` instead (each
+    component solved on its own, then placed rigidly); this joint form stays for callers that need
+    one connected graph.
+
+    pairs: [E x 2], transforms: [E x 4 x 4], confidence: [E]
+    -> (pairs [E+B x 2], transforms [E+B x 4 x 4], confidence [E+B], bridges [(i, j), ...] with i < j)
+    """
+    if not weak > 0:
+        raise ValueError(f"bridge_components: weak must be > 0, got {weak}")
+    canonical_edges(num_views, pairs, transforms, confidence)  # validates shapes, indices, confidences
+    _, bridges = component_bridges(num_views, pairs, confidence)
     if not bridges:
         return pairs, transforms, confidence, []
-    weight = weak * float(conf_np[active].min())
+    conf_np = confidence.detach().double().cpu().numpy()
+    weight = weak * float(conf_np[conf_np > 0].min())
     new_pairs = torch.tensor(bridges, dtype=pairs.dtype, device=pairs.device)
     eye = torch.eye(4, dtype=transforms.dtype, device=transforms.device).expand(len(bridges), 4, 4)
     new_conf = torch.full((len(bridges),), weight, dtype=confidence.dtype, device=confidence.device)
     logger.info("bridged %d pose-graph components with %d weak edges", len(bridges) + 1, len(bridges))
     return (torch.cat([pairs, new_pairs]), torch.cat([transforms, eye]), torch.cat([confidence, new_conf]), bridges)
+
+
+BRIDGE_STEPS = ("identity", "constant_velocity")
+
+
+def _velocity(poses: np.ndarray, labels: np.ndarray, frame: int, direction: int) -> tuple[np.ndarray, int] | None:
+    """The registered step that arrives at `frame` moving in `direction` (+1: forward in time), per
+    frame: cam_prev_from_cam_frame for the nearest earlier (direction -1: later) frame of the same
+    component, as (step [4 x 4], frames it spans), or None if the component has no such frame."""
+    same = np.flatnonzero(labels == labels[frame])
+    before = same[same < frame] if direction > 0 else same[same > frame]
+    if not len(before):
+        return None
+    prev = int(before.max() if direction > 0 else before.min())
+    return np.linalg.inv(poses[prev]) @ poses[frame], abs(frame - prev)
+
+
+def _step_power(step: np.ndarray, span: int, frames: int) -> np.ndarray:
+    """A rigid step over `span` frames, continued for `frames` frames at its per-frame rate.
+
+    The per-frame step is (R^(1/span), t / span) (exactly the step for span 1); it is composed
+    `frames` times. -> [4 x 4]
+    """
+    if frames <= 0:
+        return np.eye(4)
+    per_frame = np.eye(4)
+    rotvec = Rotation.from_matrix(step[:3, :3]).as_rotvec()
+    per_frame[:3, :3] = Rotation.from_rotvec(rotvec / span).as_matrix()
+    per_frame[:3, 3] = step[:3, 3] / span
+    return np.linalg.matrix_power(per_frame, frames)
+
+
+def place_components(
+    world_from_cam: torch.Tensor,
+    labels: torch.Tensor | np.ndarray,
+    bridges: list[tuple[int, int]],
+    anchor: int,
+    step: str = "constant_velocity",
+    max_velocity_frames: int = 10,
+) -> torch.Tensor:
+    """Place separately solved components rigidly next to each other across their bridges.
+
+    Each component's poses are right as a rigid whole but sit in a frame of their own. Starting
+    from the component of view `anchor` (left as it is), every component reached through a bridge
+    (i, j) is moved by one rigid transform so that its bridge frame starts where its registered
+    neighbour on the other side is: the same pose (`identity`), or that neighbour continued at its
+    own last registered step per frame across the gap (`constant_velocity`, for at most
+    `max_velocity_frames` frames; identity when the neighbour's component has no step to
+    continue). No weight is involved: a bridge cannot carry a component anywhere, and the step
+    across a gap is never larger than a registered step (times the gap up to
+    `max_velocity_frames`).
+
+    world_from_cam: [N x 4 x 4] (each component in its own frame; views outside every component
+    are returned unchanged), labels: [N] component per view, bridges: [(i, j), ...] joining the
+    components into a tree (see `component_bridges`), anchor: a view
+    -> world_from_cam [N x 4 x 4] float64, on the device of the input
+    """
+    if step not in BRIDGE_STEPS:
+        raise ValueError(f"place_components: step must be one of {BRIDGE_STEPS}, got {step!r}")
+    lab = np.asarray(labels.cpu().numpy() if isinstance(labels, torch.Tensor) else labels, dtype=np.int64)
+    poses = world_from_cam.detach().double().cpu().numpy().copy()
+    if lab.shape != (len(poses),):
+        raise ValueError(f"place_components: labels must be [{len(poses)}], got {lab.shape}")
+    placed = {int(lab[anchor])}
+    pending = list(bridges)
+    while pending:
+        progress = False
+        for bridge in list(pending):
+            i, j = bridge
+            li, lj = int(lab[i]), int(lab[j])
+            if (li in placed) == (lj in placed):
+                if li in placed:  # both sides already placed: a cycle of bridges, nothing to do
+                    pending.remove(bridge)
+                continue
+            near, far = (i, j) if li in placed else (j, i)
+            direction = 1 if far > near else -1
+            across = np.eye(4)  # cam_near_from_cam_far across the gap
+            if step == "constant_velocity":
+                found = _velocity(poses, lab, near, direction)
+                if found is not None:
+                    across = _step_power(found[0], found[1], min(abs(far - near), max_velocity_frames))
+            move = poses[near] @ across @ np.linalg.inv(poses[far])  # new_world_from_old_world of far's component
+            members = lab == lab[far]
+            poses[members] = move[None] @ poses[members]
+            placed.add(int(lab[far]))
+            pending.remove(bridge)
+            progress = True
+        if not progress:
+            raise ValueError(f"place_components: bridges {pending} do not reach the anchor's component")
+    return torch.from_numpy(poses).to(world_from_cam.device)
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,8 @@
 
 1. Robust synchronization of the accepted pairs of the match stage (sparse solver, iterative
    re-weighting and dropping of inconsistent pairs). Frames no pair registered are left out and later
-   posed by interpolation; several components are joined by weak bridge edges and reported.
+   posed by interpolation; several components are each synchronized on their own, then placed rigidly
+   next to each other across their bridges (``syncmatch.place_components``) and reported.
 2. Loop candidates from the estimated cameras: frames far apart in time whose cameras stand close
    together and look the same way (bounded per frame), registered from their features.
 3. GART (the paper's refinement step): every candidate pair is matched again with
@@ -49,11 +50,19 @@ class SyncStageConfig:
     loop_max_angle_deg: float = 35.0
     loop_min_frames: int = 101  # pose-based loops only for sequences longer than this (shorter: all pairs)
     min_overlap: float = 0.2  # GART and pose loops only match pairs the poses say overlap at least this much
-    bridge_weight: float = 1e-3
+    # How a separately solved component is placed across its bridge: "constant_velocity" continues the
+    # registered neighbour's last step over the gap (at most bridge_velocity_frames frames), "identity"
+    # puts the bridge frame where its neighbour is.
+    bridge_step: str = "constant_velocity"
+    bridge_velocity_frames: int = 10
     min_pairs: int = 2  # the k of the quality share "frames with >= k accepted pairs"
 
     def __post_init__(self) -> None:
         self.gart_schedule = tuple(float(v) for v in self.gart_schedule)
+        if self.bridge_step not in syncmatch.BRIDGE_STEPS:
+            raise ValueError(f"sync: bridge_step must be one of {syncmatch.BRIDGE_STEPS}, got {self.bridge_step!r}")
+        if self.bridge_velocity_frames < 0:
+            raise ValueError(f"sync: bridge_velocity_frames must be >= 0, got {self.bridge_velocity_frames}")
 
     def robust(self) -> syncmatch.RobustSyncConfig:
         return syncmatch.RobustSyncConfig(rotation_scale_deg=self.rotation_scale_deg, translation_scale_m=self.translation_scale_m,
@@ -90,39 +99,64 @@ class Solution:
 
 
 def solve(num_frames: int, graph: Graph, config: SyncStageConfig) -> Solution:
-    """Synchronize the frames that have at least one edge; components bridged, isolated frames left out."""
+    """Synchronize the frames that have at least one edge; isolated frames left out.
+
+    A graph of several components is solved one component at a time (each robustly, on its own
+    edges), then the components are placed rigidly across their bridges, starting from the largest:
+    no weak edge joins them in a solve, so one component's inconsistencies cannot move another.
+    """
     nodes = np.unique(graph.pairs.reshape(-1)) if len(graph.pairs) else np.zeros(0, np.int64)
     poses = np.full((num_frames, 4, 4), np.nan)
     registered = np.zeros(num_frames, bool)
     bridged = np.zeros(num_frames, bool)
+    num_edges = len(graph.pairs)
     if len(nodes) < 2:
-        return Solution(poses, registered, bridged, np.zeros(len(graph.pairs), bool),
-                        np.zeros(len(graph.pairs)), np.zeros(len(graph.pairs)), 0)
+        return Solution(poses, registered, bridged, np.zeros(num_edges, bool), np.zeros(num_edges), np.zeros(num_edges), 0)
     local = np.full(num_frames, -1, np.int64)
     local[nodes] = np.arange(len(nodes))
     pairs = torch.from_numpy(local[graph.pairs])
     transforms = torch.from_numpy(graph.transforms)
     conf = torch.from_numpy(graph.confidence)
-    labels = syncmatch.connected_components(len(nodes), pairs).numpy()
+    labels, bridges = syncmatch.component_bridges(len(nodes), pairs, conf)
     components = int(labels.max()) + 1
-    num_edges = len(pairs)
-    if components > 1:
-        sizes = np.bincount(labels)
-        bridged[nodes[labels != int(np.argmax(sizes))]] = True
-        pairs, transforms, conf, bridges = syncmatch.bridge_components(len(nodes), pairs, transforms, conf, config.bridge_weight)
-        log.info("%d components joined by %d weak bridge edges", components, len(bridges))
-    rejected = _long_edges_against_short(len(nodes), pairs[:num_edges], transforms[:num_edges], conf[:num_edges], config)
-    if rejected.any():
-        conf = conf.clone()
-        conf[:num_edges][torch.from_numpy(rejected)] = 0.0
-        log.info("%d of %d long pairs disagree with the short-pair solution; not used", int(rejected.sum()),
-                 num_edges)
-    result = syncmatch.robust_synchronize(len(nodes), pairs, transforms, conf, config.robust())
-    poses[nodes] = result.world_from_cam.numpy()
-    registered[nodes] = True
-    return Solution(poses, registered, bridged, result.dropped[:num_edges].numpy() | rejected,
-                    result.rotation_residual_deg[:num_edges].numpy(), result.translation_residual_m[:num_edges].numpy(),
-                    components)
+    sizes = np.bincount(labels)
+    dropped = np.zeros(num_edges, bool)
+    world = np.tile(np.eye(4), (len(nodes), 1, 1))
+    ends = labels[pairs.numpy()]
+    for c in range(components):
+        members = np.flatnonzero(labels == c)
+        if len(members) < 2:  # a frame whose only pairs have zero confidence: interpolated later
+            continue
+        edges = np.flatnonzero((ends[:, 0] == c) & (ends[:, 1] == c))
+        sub = np.full(len(nodes), -1, np.int64)
+        sub[members] = np.arange(len(members))
+        c_pairs = torch.from_numpy(sub[pairs[edges].numpy()])
+        c_trans, c_conf = transforms[edges], conf[edges].clone()
+        rejected = _long_edges_against_short(len(members), c_pairs, c_trans, c_conf, config)
+        if rejected.any():
+            c_conf[torch.from_numpy(rejected)] = 0.0
+            log.info("%d of %d long pairs disagree with the short-pair solution; not used", int(rejected.sum()), len(edges))
+        result = syncmatch.robust_synchronize(len(members), c_pairs, c_trans, c_conf, config.robust())
+        world[members] = result.world_from_cam.numpy()
+        dropped[edges] = result.dropped.numpy() | rejected
+    solved = sizes[labels] >= 2
+    if not solved.any():
+        return Solution(poses, registered, bridged, dropped, np.zeros(num_edges), np.zeros(num_edges), 0)
+    largest = int(np.argmax(sizes))
+    if bridges:
+        bridged[nodes[solved & (labels != largest)]] = True
+        anchor = int(np.flatnonzero(labels == largest)[0])
+        world = syncmatch.place_components(torch.from_numpy(world), labels, bridges, anchor, config.bridge_step,
+                                           config.bridge_velocity_frames).numpy()
+        log.info("%d components placed across %d bridges (%s)", len(bridges) + 1, len(bridges), config.bridge_step)
+    first = int(np.flatnonzero(solved)[0])
+    world = np.linalg.inv(world[first])[None] @ world  # the first registered frame at the identity, as before
+    # Residuals against the final poses (within a component the same as its own solve's; edges between
+    # components, all of zero confidence, show how well the placement agrees with them).
+    rot, trans = syncmatch.pair_residuals(torch.from_numpy(world), pairs, transforms)
+    poses[nodes[solved]] = world[solved]
+    registered[nodes[solved]] = True
+    return Solution(poses, registered, bridged, dropped, rot.numpy(), trans.numpy(), int(sizes[sizes >= 2].size))
 
 
 def _long_edges_against_short(num_views: int, pairs: torch.Tensor, transforms: torch.Tensor, conf: torch.Tensor,

@@ -1,13 +1,16 @@
-"""The sync stage's graph handling: isolated frames interpolated, components bridged, loops proposed from poses."""
+"""The sync stage's graph handling: isolated frames interpolated, components solved apart and placed across
+their bridges, loops proposed from poses."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
+import syncmatch
 from stages.sync import Graph, SyncStageConfig, fill_unregistered, pose_loop_candidates, solve
 from syncmatch import relative_transforms
-from syncmatch.geometry import random_walk_poses
+from syncmatch.geometry import axis_angle_to_matrix, random_walk_poses
 
 
 def _graph(poses: np.ndarray, pairs: list[tuple[int, int]]) -> Graph:
@@ -92,3 +95,84 @@ def test_two_components_with_a_long_pair_inside_one_are_bridged_not_an_error() -
     solution = solve(12, _graph(truth, pairs), SyncStageConfig())
     assert solution.components == 2 and solution.registered.all()
     assert _aligned_error(solution.world_from_cam, truth, list(range(2, 12))) < 1e-6
+
+
+def _gap_graph(n: int = 60, gap: tuple[int, int] = (28, 31), rot_deg: float = 1.5, trans_m: float = 0.02,
+               seed: int = 0) -> tuple[np.ndarray, Graph]:
+    """A video of n frames with window-3 pairs, noisy like real registrations, and no pair at all over
+    the frames of ``gap`` (inclusive): two components with an unmatched gap between them."""
+    truth = random_walk_poses(n, torch.Generator().manual_seed(3), step_deg=2.0, step_m=0.03).numpy()
+    lo, hi = gap
+    pairs = np.array([(i, j) for i in range(n) for j in range(i + 1, min(n, i + 4)) if j < lo or i > hi])
+    rel = relative_transforms(torch.from_numpy(truth), torch.from_numpy(pairs)).numpy()
+    rng = np.random.default_rng(seed)
+    for k in range(len(rel)):
+        noise = np.eye(4)
+        noise[:3, :3] = axis_angle_to_matrix(torch.from_numpy(rng.normal(0, np.radians(rot_deg), 3))).numpy()
+        noise[:3, 3] = rng.normal(0, trans_m, 3)
+        rel[k] = rel[k] @ noise
+    return truth, Graph(pairs, rel, rng.uniform(0.2, 1.0, len(pairs)))
+
+
+def _steps(poses: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+
+
+@pytest.mark.parametrize("noise", [(1.5, 0.02), (4.0, 0.06)])
+def test_a_bridged_component_stays_next_to_its_neighbour(noise: tuple[float, float]) -> None:
+    """Issue 16: a weak bridge edge once carried a component ~100 m away. Each component is now solved on
+    its own and placed rigidly across the gap: no step of the exported trajectory exceeds the largest
+    registered step of the sequence by much, and the whole trajectory stays in the scene."""
+    n, (lo, hi) = 60, (28, 31)
+    truth, graph = _gap_graph(n, (lo, hi), *noise)
+    solution = solve(n, graph, SyncStageConfig())
+    assert solution.components == 2 and solution.bridged[hi + 1:].all() != solution.bridged[:lo].all()
+    poses, kinds = fill_unregistered(solution, np.arange(n, dtype=float))
+    assert kinds[lo:hi + 1] == ["interpolated"] * (hi + 1 - lo)
+    steps = _steps(poses)
+    registered_steps = np.concatenate([steps[:lo - 1], steps[hi + 1:]])  # between registered neighbours
+    assert steps.max() <= 1.25 * registered_steps.max()
+    extent = float(np.ptp(truth[:, :3, 3], axis=0).max())
+    centre = poses[:lo, :3, 3].mean(axis=0)
+    assert np.linalg.norm(poses[:, :3, 3] - centre, axis=1).max() < 2 * extent  # nothing thrown out of the scene
+    # Each component keeps its own solution's shape (placing it is one rigid motion).
+    alone_pairs = graph.pairs[graph.pairs[:, 0] > hi] - (hi + 1)
+    keep = graph.pairs[:, 0] > hi
+    alone = solve(n - hi - 1, Graph(alone_pairs, graph.transforms[keep], graph.confidence[keep]), SyncStageConfig())
+    assert _aligned_error(poses, np.concatenate([np.full((hi + 1, 4, 4), np.nan), alone.world_from_cam]),
+                          list(range(hi + 1, n))) < 1e-6
+
+
+def test_the_joint_solve_with_a_weak_bridge_edge_carries_a_component_away() -> None:
+    """Why the components are no longer solved jointly: on the same noisy graph, one solve with a weak
+    identity bridge lets the far component's net imbalance travel through the bridge (metres)."""
+    n, (lo, hi) = 60, (28, 31)
+    _, graph = _gap_graph(n, (lo, hi), 4.0, 0.06)
+    nodes = np.unique(graph.pairs)
+    local = np.full(n, -1)
+    local[nodes] = np.arange(len(nodes))
+    p, t, c, bridges = syncmatch.bridge_components(len(nodes), torch.from_numpy(local[graph.pairs]),
+                                                   torch.from_numpy(graph.transforms), torch.from_numpy(graph.confidence))
+    joint = syncmatch.robust_synchronize(len(nodes), p, t, c).world_from_cam.numpy()
+    jump = float(np.linalg.norm(joint[lo, :3, 3] - joint[lo - 1, :3, 3]))  # across the bridge (local indices)
+    placed = solve(n, graph, SyncStageConfig()).world_from_cam
+    assert bridges == [(lo - 1, lo)]
+    assert jump > 1.0 and float(np.linalg.norm(placed[hi + 1, :3, 3] - placed[lo - 1, :3, 3])) < 0.5
+
+
+def test_identity_bridge_step_puts_the_bridge_frame_at_its_neighbour() -> None:
+    n, (lo, hi) = 40, (18, 20)
+    _, graph = _gap_graph(n, (lo, hi), seed=2)
+    solution = solve(n, graph, SyncStageConfig(bridge_step="identity"))
+    np.testing.assert_allclose(solution.world_from_cam[hi + 1], solution.world_from_cam[lo - 1], atol=1e-9)
+    with pytest.raises(ValueError, match="bridge_step"):
+        SyncStageConfig(bridge_step="teleport")
+
+
+def test_frames_whose_only_pairs_have_zero_confidence_are_left_to_interpolation() -> None:
+    truth = random_walk_poses(8, torch.Generator().manual_seed(4)).numpy()
+    graph = _graph(truth, [(i, i + 1) for i in range(7)])
+    graph.confidence[6] = 0.0  # frame 7's only pair
+    solution = solve(8, graph, SyncStageConfig())
+    assert solution.registered[:7].all() and not solution.registered[7] and solution.components == 1
+    assert _aligned_error(solution.world_from_cam, truth, list(range(7))) < 1e-6

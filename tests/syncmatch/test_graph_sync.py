@@ -23,8 +23,10 @@ from syncmatch.geometry import (
 from syncmatch.graph_sync import (
     RobustSyncConfig,
     bridge_components,
+    component_bridges,
     connected_components,
     pair_residuals,
+    place_components,
     robust_synchronize,
     synchronize_graph,
 )
@@ -194,6 +196,68 @@ def test_bridging_windowed_components_interleaved_and_isolated_views():
     alone = synchronize_graph(15, index[a_edges], rel[sl], conf[sl], symmetric_translations=True)
     rot_err, trans_err = pose_errors(joint[renumber[a_views]], alone)
     assert rot_err.max() < 0.01 and trans_err.max() < 1e-4
+
+
+def _scrambled_components(n=30, split=15, seed=70):
+    """Poses of two chains (0..split-1, split..n-1), each moved by its own arbitrary rigid motion."""
+    g = torch.Generator().manual_seed(seed)
+    truth = trajectory(n, g).double()
+    moved = truth.clone()
+    for views, axis in ((slice(0, split), [0.3, -1.0, 0.2]), (slice(split, n), [2.0, 0.5, -1.0])):
+        motion = make_transform(axis_angle_to_matrix(torch.tensor(axis, dtype=torch.float64)),
+                                torch.tensor([5.0, -40.0, 12.0], dtype=torch.float64) * axis[0])
+        moved[views] = motion @ truth[views]
+    labels = (torch.arange(n) >= split).long()
+    return truth, moved, labels
+
+
+def test_placed_component_starts_at_its_neighbour_and_keeps_its_shape():
+    truth, moved, labels = _scrambled_components()
+    placed = place_components(moved, labels, [(14, 15)], anchor=0, step="identity")
+    assert torch.allclose(placed[:15], moved[:15])  # the anchor's component does not move
+    assert torch.allclose(placed[15], placed[14], atol=1e-9)  # identity step: the bridge frame at its neighbour
+    assert torch.allclose(_relative_geometry(placed[15:]), _relative_geometry(truth[15:]), atol=1e-9)
+
+
+def test_constant_velocity_step_continues_the_last_registered_step():
+    truth, moved, labels = _scrambled_components()
+    placed = place_components(moved, labels, [(14, 15)], anchor=3)
+    step = invert_transform(placed[13]) @ placed[14]
+    assert torch.allclose(invert_transform(placed[14]) @ placed[15], step, atol=1e-9)
+    # anchored on the later component, the earlier one is continued backwards from frame 15
+    placed = place_components(moved, labels, [(14, 15)], anchor=20)
+    assert torch.allclose(placed[15:], moved[15:])
+    back = invert_transform(placed[16]) @ placed[15]
+    assert torch.allclose(invert_transform(placed[15]) @ placed[14], back, atol=1e-9)
+    # across a gap of 3 frames: three steps of the neighbour's rate, capped by max_velocity_frames
+    gap_labels = labels.clone()
+    gap_labels[15:18] = 2  # "unregistered" frames, not part of either component
+    placed = place_components(moved, gap_labels, [(14, 18)], anchor=0)
+    step = (invert_transform(placed[13]) @ placed[14]).numpy()
+    np.testing.assert_allclose((invert_transform(placed[14]) @ placed[18]).numpy(), np.linalg.matrix_power(step, 4), atol=1e-9)
+    capped = place_components(moved, gap_labels, [(14, 18)], anchor=0, max_velocity_frames=1)
+    np.testing.assert_allclose((invert_transform(capped[14]) @ capped[18]).numpy(), step, atol=1e-9)
+
+
+def test_place_components_rejects_bad_input():
+    _, moved, labels = _scrambled_components()
+    with pytest.raises(ValueError, match="step must be one of"):
+        place_components(moved, labels, [(14, 15)], anchor=0, step="teleport")
+    with pytest.raises(ValueError, match="labels must be"):
+        place_components(moved, labels[:-1], [(14, 15)], anchor=0)
+    three = labels.clone()
+    three[25:] = 2
+    with pytest.raises(ValueError, match="do not reach"):
+        place_components(moved, three, [(25, 26)], anchor=0)
+
+
+def test_component_bridges_match_bridge_components():
+    pairs = torch.cat([window_pairs(10, 2), window_pairs(8, 2) + 12])
+    conf = torch.ones(len(pairs), dtype=torch.float64)
+    labels, bridges = component_bridges(20, pairs, conf)
+    assert bridges == [(9, 12)] and labels[10] != labels[0] and labels[10] != labels[12]
+    rel = torch.eye(4, dtype=torch.float64).expand(len(pairs), 4, 4)
+    assert bridge_components(20, pairs, rel, conf)[3] == bridges
 
 
 def _corrupt(rel, index, g):
