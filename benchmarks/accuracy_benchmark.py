@@ -1,6 +1,7 @@
 """Estimator accuracy on the synthetic difficulty suite, sparse keyframes and the real TUM sample.
 
-Renders one sequence per family (seeds disjoint from the tests'), a sparse-keyframe variant of three of them
+Renders one sequence per family of the suite (seeds disjoint from the tests'; the real-like variants and the
+self-calibration families misregistered_depth_large / time_offset_depth_scale included), a sparse-keyframe variant of three of them
 (the same camera path sampled at 1/8 of the frame rate: every 8th frame, wide baselines), runs
 ``syncpose annotate`` on them and on ``../shared/data/tum_fr1_rpy_head``, and prints per sequence: SE(3)
 and Sim(3) ATE, rotation error, the trivial reference, success, the estimator's own likely-failed flag
@@ -26,6 +27,7 @@ from stages.synth import FAMILIES, family_config, write_sequence  # noqa: E402
 
 TUM_SAMPLE = HERE.parent.parent / "shared" / "data" / "tum_fr1_rpy_head"
 SEED = 9000  # the tests use seeds below 1000
+QUICK_FAMILIES = ["easy", "low_texture", "fast_motion", "real_easy"]  # real_easy: the real-like sensor profile
 
 
 def render_suite(root: Path, frames: int, width: int, height: int, families: list[str], seed: int = SEED) -> None:
@@ -110,7 +112,7 @@ def passes_markdown(first: list[dict], last: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--quick", action="store_true", help="320x240, 40 frames, three families")
+    parser.add_argument("--quick", action="store_true", help="320x240, 40 frames, four families (" + ", ".join(QUICK_FAMILIES) + ")")
     parser.add_argument("--out", type=Path, default=HERE / "results")
     parser.add_argument("--work", type=Path, default=None, help="folder for rendered data and runs")
     parser.add_argument("--frames", type=int, default=None)
@@ -124,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     frames = args.frames or (40 if args.quick else 150)
     width = args.width or (320 if args.quick else 640)
     height = args.height or (240 if args.quick else 480)
-    families = args.families.split(",") if args.families else (["easy", "low_texture", "fast_motion"] if args.quick else list(FAMILIES))
+    families = args.families.split(",") if args.families else (QUICK_FAMILIES if args.quick else list(FAMILIES))
     work = args.work or (args.out / "accuracy_work")
     extra = args.args.split()
     backend = extra[extra.index("--backend") + 1] if "--backend" in extra else "rootsift"
