@@ -90,7 +90,9 @@ class SensorConfig:
     ``depth_distortion_field_px`` add a fixed per-sensor disparity bias (in sensor pixels, like
     structured-light sensors' residual lens / pattern distortion): radial (this value at the image corners,
     growing with r^2) plus a smooth low-frequency field of this standard deviation; a disparity bias
-    becomes a depth error growing with z^2 (needs ``baseline_m`` > 0).
+    becomes a depth error growing with z^2 (needs ``baseline_m`` > 0). ``covered_fraction`` (start, stop):
+    the frames i with start <= i / num_frames < stop are taken with the lens covered (a hand over the
+    camera): a dark, noisy colour image and no depth; the exposure state does not see them.
     """
 
     depth_noise_base_m: float = 0.0005
@@ -121,6 +123,7 @@ class SensorConfig:
     rolling_shutter_s: float = 0.0
     depth_distortion_radial_px: float = 0.0
     depth_distortion_field_px: float = 0.0
+    covered_fraction: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         if not self.depth_scale > 0:
@@ -129,11 +132,19 @@ class SensorConfig:
             raise ValueError(f"SensorConfig: rolling_shutter_s must be >= 0, got {self.rolling_shutter_s}")
         if abs(self.depth_time_offset_s) > 1.0:
             raise ValueError(f"SensorConfig: depth_time_offset_s must be within 1 s, got {self.depth_time_offset_s}")
+        lo, hi = self.covered_fraction
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError(f"SensorConfig: covered_fraction must satisfy 0 <= start <= stop <= 1, got {self.covered_fraction}")
         if self.depth_distortion_field_px < 0:
             raise ValueError(f"SensorConfig: depth_distortion_field_px must be >= 0, got {self.depth_distortion_field_px}")
         if (self.depth_distortion_radial_px or self.depth_distortion_field_px) and not (
                 self.baseline_m > 0 and self.sensor_focal_px > 0):
             raise ValueError("SensorConfig: a depth distortion (disparity bias) needs baseline_m > 0 and sensor_focal_px > 0")
+
+    def covered(self, frame: int, num_frames: int) -> bool:
+        """Whether ``frame`` of a sequence of ``num_frames`` is taken with the lens covered."""
+        lo, hi = self.covered_fraction
+        return hi > lo and lo <= frame / num_frames < hi
 
     @property
     def has_distortion(self) -> bool:

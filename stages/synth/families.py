@@ -9,7 +9,9 @@ the depth camera sits a few millimetres and a fraction of a degree off the colou
 ignores it) and depth noise grows twice as fast with distance: the bias of real RGB-D rigs.
 ``misregistered_depth_large``: the same with a centimetre-sized offset (2.9 cm, 1.0 deg), the size a
 self-calibration must recover. ``time_offset_depth_scale``: depth measured 25 ms after the colour image
-(both files carry the colour timestamp) and 3 % short (depth scale 0.97).
+(both files carry the colour timestamp) and 3 % short (depth scale 0.97). ``covered_gap``: the easy path with the lens covered for the middle tenth of
+the sequence (15 of 150 frames, 4 of 40): nothing registers across the gap, so the pose graph falls
+into two components that the sync stage must place next to each other.
 
 ``real_<family>`` (any family above, e.g. ``real_easy``) is that family seen by a realistic structured-light
 RGB-D sensor (``REAL_LIKE``): a fixed radial + low-frequency disparity bias (centimetres at the image
@@ -35,6 +37,7 @@ FAMILIES: tuple[str, ...] = (
     "misregistered_depth",
     "misregistered_depth_large",
     "time_offset_depth_scale",
+    "covered_gap",
     "real_easy",
     "real_fast_motion",
     "real_low_texture",
@@ -108,6 +111,9 @@ def _family_parts(family: str) -> tuple[SceneConfig, TrajectoryConfig, SensorCon
     elif family == "time_offset_depth_scale":
         traj = dataclasses.replace(traj, speed_mps=0.35, turn_rate_dps=18.0)
         sensor = dataclasses.replace(sensor, depth_time_offset_s=0.025, depth_scale=0.97)
+    elif family == "covered_gap":
+        traj = dataclasses.replace(traj, speed_mps=0.2, turn_rate_dps=10.0)
+        sensor = dataclasses.replace(sensor, covered_fraction=(0.45, 0.55))
     elif family == "long_loop":
         traj = dataclasses.replace(traj, loops=2.0, speed_mps=0.3)
         frames = LONG_LOOP_FRAMES

@@ -86,7 +86,8 @@ def sensor_truth(config: SynthConfig) -> dict[str, Any]:
     colour_from_depth: [4 x 4] nested list (identity when colour and depth are one camera), with its
     translation_m (norm) and rotation_deg (angle); depth_scale: measured / true depth;
     depth_time_offset_s: depth time - colour time (the files carry the colour time);
-    rolling_shutter_s: colour readout time top to bottom row; depth_distortion_*: see SensorConfig.
+    rolling_shutter_s: colour readout time top to bottom row; depth_distortion_*: see SensorConfig;
+    covered_frames: indices of the frames taken with the lens covered (nothing to register).
     """
     sensor = config.sensor
     offset = colour_from_depth(config)
@@ -101,6 +102,7 @@ def sensor_truth(config: SynthConfig) -> dict[str, Any]:
         "rolling_shutter_s": float(sensor.rolling_shutter_s),
         "depth_distortion_radial_px": float(sensor.depth_distortion_radial_px),
         "depth_distortion_field_px": float(sensor.depth_distortion_field_px),
+        "covered_frames": [i for i in range(config.num_frames) if sensor.covered(i, config.num_frames)],
     }
 
 
@@ -231,7 +233,12 @@ def _render_into(folder: Path, config: SynthConfig, seed: int, name: str) -> Non
         def project_at(points: np.ndarray, tau: float, t0: float = float(rel[i])) -> np.ndarray:
             return _project(path.world_from_cam(np.array([t0 + tau]))[0], K, points)
 
-        rgb = camera.capture(frame, rng_frame, project_at)
+        if sensor.covered(i, config.num_frames):  # lens covered: read noise on black, no depth
+            dark = np.abs(rng_frame.normal(0.0, 2.0, (config.height, config.width, 1))) + 1.0
+            rgb = np.repeat(np.clip(np.rint(dark), 0, 255).astype(np.uint8), 3, axis=2)
+            depth = np.zeros_like(depth)
+        else:
+            rgb = camera.capture(frame, rng_frame, project_at)
         if not cv2.imwrite(str(folder / "rgb" / f"{names[i]}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
             raise OSError(f"{folder / 'rgb' / names[i]}.png: cannot write image")
         if not cv2.imwrite(str(folder / "depth" / f"{names[i]}.png"), depth_to_png_units(depth)):

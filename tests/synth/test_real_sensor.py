@@ -29,7 +29,7 @@ from stages.synth.writer import MARKER, _rng
 
 ORIGINAL_FAMILIES = ("easy", "fast_motion", "low_texture", "repetitive_texture", "lighting_change", "depth_holes",
                      "long_loop", "misregistered_depth")
-NEW_KNOBS = {"depth_scale": 1.0, "depth_time_offset_s": 0.0, "rolling_shutter_s": 0.0,
+NEW_KNOBS = {"depth_scale": 1.0, "depth_time_offset_s": 0.0, "rolling_shutter_s": 0.0, "covered_fraction": (0.0, 0.0),
              "depth_distortion_radial_px": 0.0, "depth_distortion_field_px": 0.0}
 
 
@@ -212,3 +212,23 @@ def test_real_like_depth_error_grows_with_distance_and_is_quantised() -> None:
         step = z * z * sensor.disparity_step_px / fb  # the quantisation step in z near z
         assert np.median(np.diff(levels)) == pytest.approx(step, rel=0.1)
     assert spread[3.0] > 5 * spread[1.0]
+
+
+def test_covered_frames_are_dark_without_depth_and_leave_the_exposure_alone(tmp_path: Path) -> None:
+    config = family_config("covered_gap", num_frames=10, width=32, height=24)
+    covered = [i for i in range(10) if config.sensor.covered(i, 10)]
+    assert covered == [5] and read_sensor_truth(write_sequence(tmp_path / "gap", config, seed=2))["covered_frames"] == [5]
+    plain = write_sequence(tmp_path / "plain", dataclasses.replace(config, sensor=dataclasses.replace(
+        config.sensor, covered_fraction=(0.0, 0.0))), seed=2)
+    rgb = sorted((tmp_path / "gap" / "rgb").glob("*.png"))
+    depth = sorted((tmp_path / "gap" / "depth").glob("*.png"))
+    assert cv2.imread(str(rgb[5])).mean() < 6 and not cv2.imread(str(depth[5]), cv2.IMREAD_UNCHANGED).any()
+    assert rgb[4].read_bytes() == (plain / "rgb" / rgb[4].name).read_bytes()  # before the gap: the same images
+    for k in (4, 6, 9):
+        assert depth[k].read_bytes() == (plain / "depth" / depth[k].name).read_bytes()
+        # after it the exposure carries on from frame 4 (one drift step fewer): about the same brightness,
+        # not a camera that metered a black frame
+        ours, theirs = (cv2.imread(str(p)).astype(float) for p in (rgb[k], plain / "rgb" / rgb[k].name))
+        assert abs(ours.mean() - theirs.mean()) < 0.05 * theirs.mean()
+    with pytest.raises(ValueError, match="covered_fraction"):
+        dataclasses.replace(config.sensor, covered_fraction=(0.6, 0.5))
