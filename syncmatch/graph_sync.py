@@ -282,16 +282,17 @@ def bridge_components(
 BRIDGE_STEPS = ("identity", "constant_velocity")
 
 
-def _velocity(poses: np.ndarray, labels: np.ndarray, frame: int, direction: int) -> tuple[np.ndarray, int] | None:
-    """The registered step that arrives at `frame` moving in `direction` (+1: forward in time), per
-    frame: cam_prev_from_cam_frame for the nearest earlier (direction -1: later) frame of the same
-    component, as (step [4 x 4], frames it spans), or None if the component has no such frame."""
-    same = np.flatnonzero(labels == labels[frame])
-    before = same[same < frame] if direction > 0 else same[same > frame]
+def _velocity(poses: np.ndarray, labels: np.ndarray, frames: np.ndarray, view: int, direction: int
+              ) -> tuple[np.ndarray, int] | None:
+    """The registered step that arrives at `view` moving in `direction` (+1: forward in time):
+    cam_prev_from_cam_view for the nearest earlier (direction -1: later) view of the same
+    component, as (step [4 x 4], frames it spans), or None if the component has no such view."""
+    same = np.flatnonzero(labels == labels[view])
+    before = same[same < view] if direction > 0 else same[same > view]
     if not len(before):
         return None
     prev = int(before.max() if direction > 0 else before.min())
-    return np.linalg.inv(poses[prev]) @ poses[frame], abs(frame - prev)
+    return np.linalg.inv(poses[prev]) @ poses[view], max(1, int(abs(frames[view] - frames[prev])))
 
 
 def _step_power(step: np.ndarray, span: int, frames: int) -> np.ndarray:
@@ -316,6 +317,7 @@ def place_components(
     anchor: int,
     step: str = "constant_velocity",
     max_velocity_frames: int = 10,
+    frames: np.ndarray | None = None,
 ) -> torch.Tensor:
     """Place separately solved components rigidly next to each other across their bridges.
 
@@ -331,7 +333,9 @@ def place_components(
 
     world_from_cam: [N x 4 x 4] (each component in its own frame; views outside every component
     are returned unchanged), labels: [N] component per view, bridges: [(i, j), ...] joining the
-    components into a tree (see `component_bridges`), anchor: a view
+    components into a tree (see `component_bridges`), anchor: a view, frames: [N] increasing frame
+    number of each view, for the lengths of steps and gaps (None: the view indices; pass it when the
+    views are a subset of the frames, e.g. frames without pairs left out)
     -> world_from_cam [N x 4 x 4] float64, on the device of the input
     """
     if step not in BRIDGE_STEPS:
@@ -340,6 +344,9 @@ def place_components(
     poses = world_from_cam.detach().double().cpu().numpy().copy()
     if lab.shape != (len(poses),):
         raise ValueError(f"place_components: labels must be [{len(poses)}], got {lab.shape}")
+    frame_no = np.arange(len(poses)) if frames is None else np.asarray(frames, dtype=np.int64)
+    if frame_no.shape != (len(poses),) or np.any(np.diff(frame_no) <= 0):
+        raise ValueError(f"place_components: frames must be [{len(poses)}] and increasing")
     placed = {int(lab[anchor])}
     pending = list(bridges)
     while pending:
@@ -355,9 +362,10 @@ def place_components(
             direction = 1 if far > near else -1
             across = np.eye(4)  # cam_near_from_cam_far across the gap
             if step == "constant_velocity":
-                found = _velocity(poses, lab, near, direction)
+                found = _velocity(poses, lab, frame_no, near, direction)
                 if found is not None:
-                    across = _step_power(found[0], found[1], min(abs(far - near), max_velocity_frames))
+                    gap = int(abs(frame_no[far] - frame_no[near]))
+                    across = _step_power(found[0], found[1], min(gap, max_velocity_frames))
             move = poses[near] @ across @ np.linalg.inv(poses[far])  # new_world_from_old_world of far's component
             members = lab == lab[far]
             poses[members] = move[None] @ poses[members]

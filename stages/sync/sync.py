@@ -91,7 +91,7 @@ class Solution:
 
     world_from_cam: np.ndarray
     registered: np.ndarray  # [N] bool: part of a synchronized component
-    bridged: np.ndarray  # [N] bool: in a component joined to the largest by a bridge edge
+    bridged: np.ndarray  # [N] bool: in a component placed next to the largest across a bridge
     dropped: np.ndarray
     rotation_residual_deg: np.ndarray
     translation_residual_m: np.ndarray
@@ -147,7 +147,7 @@ def solve(num_frames: int, graph: Graph, config: SyncStageConfig) -> Solution:
         bridged[nodes[solved & (labels != largest)]] = True
         anchor = int(np.flatnonzero(labels == largest)[0])
         world = syncmatch.place_components(torch.from_numpy(world), labels, bridges, anchor, config.bridge_step,
-                                           config.bridge_velocity_frames).numpy()
+                                           config.bridge_velocity_frames, frames=nodes).numpy()
         log.info("%d components placed across %d bridges (%s)", len(bridges) + 1, len(bridges), config.bridge_step)
     first = int(np.flatnonzero(solved)[0])
     world = np.linalg.inv(world[first])[None] @ world  # the first registered frame at the identity, as before

@@ -160,11 +160,17 @@ def test_the_joint_solve_with_a_weak_bridge_edge_carries_a_component_away() -> N
     assert jump > 1.0 and float(np.linalg.norm(placed[hi + 1, :3, 3] - placed[lo - 1, :3, 3])) < 0.5
 
 
-def test_identity_bridge_step_puts_the_bridge_frame_at_its_neighbour() -> None:
-    n, (lo, hi) = 40, (18, 20)
+def test_bridge_steps_across_a_gap_of_unregistered_frames() -> None:
+    n, (lo, hi) = 40, (22, 24)  # the earlier component is the larger one: the later one is placed after it
     _, graph = _gap_graph(n, (lo, hi), seed=2)
     solution = solve(n, graph, SyncStageConfig(bridge_step="identity"))
     np.testing.assert_allclose(solution.world_from_cam[hi + 1], solution.world_from_cam[lo - 1], atol=1e-9)
+    # constant velocity: the last registered step, once per frame of the gap (4 here: 21 -> 25), not
+    # once per registered view
+    poses = solve(n, graph, SyncStageConfig()).world_from_cam
+    step = np.linalg.inv(poses[lo - 2]) @ poses[lo - 1]
+    np.testing.assert_allclose(np.linalg.inv(poses[lo - 1]) @ poses[hi + 1], np.linalg.matrix_power(step, hi + 2 - lo),
+                               atol=1e-9)
     with pytest.raises(ValueError, match="bridge_step"):
         SyncStageConfig(bridge_step="teleport")
 

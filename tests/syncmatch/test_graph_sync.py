@@ -237,6 +237,12 @@ def test_constant_velocity_step_continues_the_last_registered_step():
     np.testing.assert_allclose((invert_transform(placed[14]) @ placed[18]).numpy(), np.linalg.matrix_power(step, 4), atol=1e-9)
     capped = place_components(moved, gap_labels, [(14, 18)], anchor=0, max_velocity_frames=1)
     np.testing.assert_allclose((invert_transform(capped[14]) @ capped[18]).numpy(), step, atol=1e-9)
+    # the same gap with the unregistered frames left out of the views: `frames` gives the time gap
+    keep = torch.tensor([k for k in range(30) if not 15 <= k < 18])
+    placed = place_components(moved[keep], labels[keep], [(14, 15)], anchor=0, frames=keep.numpy())
+    np.testing.assert_allclose((invert_transform(placed[14]) @ placed[15]).numpy(), np.linalg.matrix_power(step, 4), atol=1e-9)
+    with pytest.raises(ValueError, match="frames must be"):
+        place_components(moved[keep], labels[keep], [(14, 15)], anchor=0, frames=keep.numpy()[::-1])
 
 
 def test_place_components_rejects_bad_input():
