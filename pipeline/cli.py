@@ -294,7 +294,7 @@ def _finish(reports: list[StageReport]) -> None:
 def _guard(fn, *args, **kwargs):  # noqa: ANN001, ANN202 - tiny adapter turning input errors into exit 2
     try:
         return fn(*args, **kwargs)
-    except (InputError, ManifestError, DownloadError, FileNotFoundError) as exc:
+    except (InputError, ManifestError, DownloadError, FileNotFoundError, ExecutorUnavailable) as exc:
         raise _fail(str(exc)) from exc
 
 

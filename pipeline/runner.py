@@ -22,7 +22,9 @@ import errno
 import hashlib
 import json
 import logging
+import os
 import shutil
+import socket
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -244,16 +246,18 @@ def plan_order(report: StageReport, units: list[Unit]) -> None:
 
 
 def finish_unit(unit: Unit, store: StateStore, report: StageReport, status: str, seconds: float,
-                outputs: list[str] | None = None, summary: str | None = None, error: str | None = None) -> None:
+                outputs: list[str] | None = None, summary: str | None = None, error: str | None = None,
+                where: dict[str, Any] | None = None) -> None:
     """The driver's half of a unit that ran elsewhere: its record (done only now that the outputs are
-    durable), or its failure recorded as the sequential runner records it."""
+    durable), or its failure recorded as the sequential runner records it. ``where``: the record's
+    ``node``, ``worker`` and ``attempts``."""
     start = time.perf_counter() - seconds
     if status == FAILED:
-        _record_failure(unit, store, report, error or "failed", start)
+        _record_failure(unit, store, report, error or "failed", start, where)
         return
     faults.checkpoint("after-work")
     paths = [store.relative(Path(p)) for p in outputs or []]
-    _write_record(unit, store, DONE, start, outputs=paths, summary=summary)
+    _write_record(unit, store, DONE, start, where, outputs=paths, summary=summary)
     faults.checkpoint("after-record")
     report.written.append(unit.id)
     log.info("%s: %s (%.1f s)", unit.id, summary or "done", seconds)
@@ -306,7 +310,8 @@ def _storage_fault(exc: BaseException, where: Path) -> StorageError | None:
     return None
 
 
-def _record_failure(unit: Unit, store: StateStore, report: StageReport, error: str, start: float) -> None:
+def _record_failure(unit: Unit, store: StateStore, report: StageReport, error: str, start: float,
+                    where: dict[str, Any] | None = None) -> None:
     log.error("%s failed: %s", unit.id, error)
     if unit.on_failure is not None:
         try:
@@ -315,13 +320,21 @@ def _record_failure(unit: Unit, store: StateStore, report: StageReport, error: s
             raise
         except Exception:  # recording the failure must not hide the original error
             log.exception("%s: could not record the failure", unit.id)
-    _write_record(unit, store, FAILED, start, error=error)
+    _write_record(unit, store, FAILED, start, where, error=error)
     report.failed[unit.id] = error
 
 
-def _write_record(unit: Unit, store: StateStore, status: str, start: float, **fields: Any) -> float:
+def this_process() -> dict[str, Any]:
+    """Where a unit run in this process ran: the host (as its node) and host:pid."""
+    host = socket.gethostname()
+    return {"node": host, "worker": f"{host}:{os.getpid()}", "attempts": 1}
+
+
+def _write_record(unit: Unit, store: StateStore, status: str, start: float, where: dict[str, Any] | None = None,
+                  **fields: Any) -> float:
     """Write the unit's completion record (the last write of a unit); returns its run time in seconds."""
     seconds = time.perf_counter() - start
+    fields.update(where if where is not None else this_process())
     store.write(
         UnitRecord(
             unit=unit.id, stage=unit.stage, sequence=unit.sequence, status=status, fingerprint=unit.fingerprint,

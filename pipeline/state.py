@@ -36,6 +36,12 @@ class UnitRecord:
     summary: str | None = None
     finished_at: str = ""
     seconds: float = 0.0
+    # Where the unit ran (records written before these fields read them as None / 1): the node (the Ray
+    # node id on a Ray cluster, else the host name), the worker process (host:pid) and how many times it
+    # was started (more than 1: its worker or node was lost and it ran again elsewhere).
+    node: str | None = None
+    worker: str | None = None
+    attempts: int = 1
 
 
 class StateStore:

@@ -90,6 +90,25 @@ class Executor(ABC):
 
     def close(self) -> None:
         """Release what the executor started (idempotent)."""
+        self.sweep_lost()
+
+    def note_lost(self, store: StateStore) -> None:
+        """A unit's worker was lost mid-unit: its half-written temporaries stay in ``store``'s run
+        directory until :meth:`sweep_lost` (at close, when nothing of this command runs any more)."""
+        lost = self.__dict__.setdefault("_lost_roots", set())
+        lost.add(store.layout.root)
+
+    def sweep_lost(self) -> None:
+        """Remove the temporaries lost workers left (the command still holds the run-directory lock)."""
+        import logging
+
+        from ..runner import remove_stale_temporaries
+
+        for root in sorted(self.__dict__.pop("_lost_roots", set())):
+            removed = remove_stale_temporaries(root)
+            if removed:
+                logging.getLogger("syncpose.pipeline").info(
+                    "removed %d temporary file(s) left in %s by lost workers", removed, root)
 
     def describe(self) -> str:
         return self.name

@@ -87,6 +87,7 @@ class ProcessPool(Executor):
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
+        self.sweep_lost()
 
     def _spec(self, stage: Stage) -> StageSpec:
         cached = self._specs.get(id(stage))
@@ -144,6 +145,7 @@ class ProcessPool(Executor):
                     outcome = future.result()
                 except BrokenProcessPool as exc:
                     self._broken = str(exc) or "a worker process died"
+                    self.note_lost(job.store)
                     if job.attempts > self.retries:
                         record_lost(job.unit, job.store, job.report, self._broken, job.attempts)
                         return job.stage, job.unit
@@ -151,7 +153,7 @@ class ProcessPool(Executor):
                     continue
                 except Exception as exc:  # noqa: BLE001 - e.g. a result that could not be sent back
                     outcome = UnitOutcome(job.unit.id, FAILED, 0.0, error=f"{type(exc).__name__}: {exc}")
-                record_outcome(job.unit, outcome, job.store, job.report)
+                record_outcome(job.unit, outcome, job.store, job.report, job.attempts)
                 return job.stage, job.unit
         except BaseException:
             self.abandon()  # a storage fault or an interrupt: nothing more runs

@@ -26,16 +26,19 @@ def replay_logs(outcome: UnitOutcome) -> None:
             }))
 
 
-def record_outcome(unit: Unit, outcome: UnitOutcome, store: StateStore, report: StageReport) -> None:
-    """Record a returned unit; a storage fault is raised (the runner stops the stage on it)."""
+def record_outcome(unit: Unit, outcome: UnitOutcome, store: StateStore, report: StageReport,
+                   attempts: int = 1) -> None:
+    """Record a returned unit (with the node and worker it ran on, and its attempts); a storage fault is
+    raised (the runner stops the stage on it)."""
     replay_logs(outcome)
     if outcome.status == STORAGE:
         raise outcome.storage  # type: ignore[misc]
     finish_unit(unit, store, report, outcome.status, outcome.seconds, outputs=outcome.outputs,
-                summary=outcome.summary, error=outcome.error)
+                summary=outcome.summary, error=outcome.error,
+                where={"node": outcome.node or None, "worker": outcome.worker or None, "attempts": attempts})
 
 
 def record_lost(unit: Unit, store: StateStore, report: StageReport, why: str, attempts: int) -> None:
     """A unit whose worker died on every attempt: a failure of this unit (the others go on)."""
-    finish_unit(unit, store, report, FAILED, 0.0,
-                error=f"worker lost on all {attempts} attempt(s): {why}")
+    finish_unit(unit, store, report, FAILED, 0.0, error=f"worker lost on all {attempts} attempt(s): {why}",
+                where={"node": None, "worker": None, "attempts": attempts})

@@ -46,7 +46,22 @@ class UnitOutcome:
     error: str | None = None
     storage: BaseException | None = None  # the StorageError that must stop the command
     logs: list[tuple[int, str, str]] = field(default_factory=list)  # (level, logger name, message)
-    worker: str = ""
+    worker: str = ""  # host:pid
+    node: str = ""  # the Ray node id in a Ray worker, else the host name
+
+
+def node_id() -> str:
+    """The node this process runs on: its Ray node id inside a Ray worker (host names repeat on a test
+    cluster and say nothing about which raylet ran a task), else the host name."""
+    import sys
+
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        try:
+            return str(ray.get_runtime_context().get_node_id())
+        except Exception:  # noqa: BLE001 - a driver-side call outside a task: fall back to the host
+            pass
+    return socket.gethostname()
 
 
 class _Capture(logging.Handler):
@@ -91,6 +106,7 @@ def execute_unit(spec: StageSpec, unit_id: str, fingerprint: str, sequence: str 
     unit's own errors."""
     start = time.perf_counter()
     worker = f"{socket.gethostname()}:{os.getpid()}"
+    node = node_id()
     capture = _Capture()
     logger = logging.getLogger("syncpose")
     saved = (logger.level, logger.propagate)
@@ -100,7 +116,7 @@ def execute_unit(spec: StageSpec, unit_id: str, fingerprint: str, sequence: str 
 
     def outcome(status: str, **fields: object) -> UnitOutcome:
         return UnitOutcome(unit_id, status, time.perf_counter() - start, logs=capture.records, worker=worker,
-                           **fields)  # type: ignore[arg-type]
+                           node=node, **fields)  # type: ignore[arg-type]
 
     try:
         try:
