@@ -103,6 +103,7 @@ def run_chain(stages: list[Stage], layout: RunLayout, force: bool = False,
     first: dict[str, list[Unit]] = {}
     for unit in stages[0].plan():
         first.setdefault(unit.sequence, []).append(unit)
+    executor.expect(len(first))  # sequences that can move through the chain side by side
     capacity = max(1, executor.capacity)
     description = " -> ".join(s.name for s in stages)
     try:

@@ -106,6 +106,7 @@ CheckpointOpt = Annotated[Optional[str], typer.Option("--checkpoint", help="Back
 PosesOpt = Annotated[Optional[str], typer.Option("--poses", help="Poses label '<method>-pass<k>' (default: the newest in the run).")]
 ExecutorOpt = Annotated[ExecutorKind, typer.Option("--executor", help="Where units run: 'local' (this machine; see --jobs) or 'ray' (a Ray cluster, or a local Ray instance; needs pip install syncpose[ray]).")]
 JobsOpt = Annotated[int, typer.Option("--jobs", "-j", min=1, help="Units at a time: a local process pool of N workers (--executor local), or the CPUs of the local Ray instance (--executor ray; default all).")]
+AutoJobsOpt = Annotated[Optional[int], typer.Option("--jobs", "-j", min=1, help="Units at a time. Default: every core, used by as many sequences as a stage has (a local process pool of min(cores, sequences) workers; a single sequence runs in this process and extracts its features in parallel chunks); --jobs 1: one unit at a time on one core; N: a pool of N workers. With --executor ray: the CPUs of the local Ray instance (default all).")]
 RayAddressOpt = Annotated[Optional[str], typer.Option("--ray-address", help="Join this Ray cluster ('auto' or HOST:PORT) instead of starting a local instance; the run directory must be on a filesystem every node mounts at the same path.")]
 RetriesOpt = Annotated[int, typer.Option("--retries", min=0, help="Times a unit is retried when its worker process dies (pool or Ray); a unit's own errors are not retried.")]
 
@@ -113,7 +114,7 @@ RetriesOpt = Annotated[int, typer.Option("--retries", min=0, help="Times a unit 
 _executors: dict[tuple, Executor] = {}
 
 
-def _executor(kind: ExecutorKind, jobs: int, ray_address: str | None, retries: int) -> Executor:
+def _executor(kind: ExecutorKind, jobs: int | None, ray_address: str | None, retries: int) -> Executor:
     """The command's executor (one per command, made on first use, closed by _finish)."""
     key = (ExecutorKind(kind), jobs, ray_address, retries)
     if key not in _executors:
@@ -437,7 +438,7 @@ def annotate(
     no_finetune: Annotated[bool, typer.Option("--no-finetune", help="With --backend syncmatch: skip fine-tuning and pass 1.")] = False,
     force: ForceOpt = False, dry_run: DryRunOpt = False, seed: SeedOpt = 0, base_url: BaseUrlOpt = None,
     verify_images: VerifyOpt = None, verbose: VerboseOpt = False, executor: ExecutorOpt = ExecutorKind.local,
-    jobs: JobsOpt = 1, ray_address: RayAddressOpt = None, retries: RetriesOpt = 3,
+    jobs: AutoJobsOpt = None, ray_address: RayAddressOpt = None, retries: RetriesOpt = 3,
 ) -> None:
     """Run the whole plan for a dataset: ingest, features, match, sync, refine, export, evaluate."""
     order = list(StageName)

@@ -202,6 +202,7 @@ def run_stage(
         from .executors.local import LocalExecutor
 
         executor = LocalExecutor()
+    executor.expect(len(todo))
     try:
         try:
             executor.run_units(stage, todo, store, report)

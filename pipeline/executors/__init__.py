@@ -1,7 +1,10 @@
 """Executors: where the units of a stage run. The runner decides what runs; an executor only runs it.
 
-- ``local`` (the default): one unit after another in this process, as the runner always did; with
-  ``--jobs N`` (N > 1) a local process pool (:class:`ProcessPool`).
+- ``local`` (the default): without ``--jobs``, :class:`~pipeline.executors.auto.AutoExecutor`: a stage (or
+  chain of stages) with several sequences runs on a process pool of min(cores, sequences) workers, one with
+  a single sequence runs in this process with every core (the features stage then extracts frame chunks
+  in parallel); ``--jobs 1``: one unit after another in this process on one core, as the runner always
+  did; ``--jobs N`` (N > 1) a local process pool of N workers (:class:`ProcessPool`).
 - ``ray``: units as Ray tasks, on a local Ray instance started (and shut down) by the command, or on an
   existing cluster (``--ray-address auto|HOST:PORT``). Ray is an optional extra: ``pip install 'syncpose[ray]'``.
 
@@ -56,6 +59,10 @@ class Executor(ABC):
     @property
     def capacity(self) -> int:
         return 1
+
+    def expect(self, parallel: int) -> None:
+        """The runner's hint before a stage or chain: at most ``parallel`` units can usefully run side by
+        side (its sequences). Nothing is in flight when it is called. Most executors ignore it."""
 
     @abstractmethod
     def submit(self, stage: Stage, unit: Unit, store: StateStore, report: StageReport) -> None:
@@ -124,12 +131,21 @@ def ray_available() -> bool:
     return importlib.util.find_spec("ray") is not None
 
 
-def make_executor(kind: ExecutorKind | str = ExecutorKind.local, jobs: int = 1, ray_address: str | None = None,
+def make_executor(kind: ExecutorKind | str = ExecutorKind.local, jobs: int | None = 1, ray_address: str | None = None,
                   retries: int = 3) -> Executor:
-    """The executor for ``--executor/--jobs/--ray-address/--retries``; raises ExecutorUnavailable for Ray
-    when it is not installed (checked now, before any unit runs)."""
+    """The executor for ``--executor/--jobs/--ray-address/--retries`` (``jobs`` None: chosen per stage from
+    the cores and the sequences); raises ExecutorUnavailable for Ray when it is not installed (checked now,
+    before any unit runs)."""
     kind = ExecutorKind(kind)
-    if jobs < 1:
+    if jobs is None:
+        if kind is ExecutorKind.local and ray_address is None:
+            from stages.common.cpus import available_cores
+
+            from .auto import AutoExecutor
+
+            return AutoExecutor(available_cores(), retries=retries)
+        jobs = 0 if kind is ExecutorKind.ray else 1  # Ray: all the CPUs of the instance
+    elif jobs < 1:
         raise ValueError(f"--jobs must be at least 1, got {jobs}")
     if kind is ExecutorKind.ray:
         if not ray_available():
@@ -137,6 +153,7 @@ def make_executor(kind: ExecutorKind | str = ExecutorKind.local, jobs: int = 1, 
         from .ray_executor import RayExecutor
 
         return RayExecutor(address=ray_address, num_cpus=jobs if jobs > 1 else None, retries=retries)
+    jobs = max(1, jobs)
     if ray_address is not None:
         raise ValueError("--ray-address goes with --executor ray")
     if jobs > 1:

@@ -1,4 +1,7 @@
-"""The sequential executor: every unit in this process, one after another (the runner's historic behaviour)."""
+"""The sequential executor: every unit in this process, one after another (the runner's historic behaviour).
+
+``cpu_budget``: the cores each unit may use (:mod:`stages.common.cpus`); 1 for ``--jobs 1``, every core when
+the automatic choice runs a single sequence here."""
 
 from __future__ import annotations
 
@@ -15,17 +18,24 @@ if TYPE_CHECKING:
 class LocalExecutor(Executor):
     name = "local"
 
-    def __init__(self) -> None:
+    def __init__(self, cpu_budget: int = 1) -> None:
+        self.cpu_budget = cpu_budget
         self._queue: deque[tuple[Stage, Unit, StateStore, StageReport]] = deque()
 
     def submit(self, stage: Stage, unit: Unit, store: StateStore, report: StageReport) -> None:
         self._queue.append((stage, unit, store, report))
 
     def wait_one(self) -> tuple[Stage, Unit]:
+        from stages.common.cpus import set_cpu_budget
+
         from ..runner import run_unit_here
 
         stage, unit, store, report = self._queue.popleft()
-        run_unit_here(unit, store, report)
+        set_cpu_budget(self.cpu_budget)
+        try:
+            run_unit_here(unit, store, report)
+        finally:
+            set_cpu_budget(None)
         return stage, unit
 
     def in_flight(self) -> int:

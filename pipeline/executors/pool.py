@@ -32,6 +32,28 @@ if TYPE_CHECKING:
     from ..state import StateStore
 
 
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _start_forkserver(threads: int) -> None:
+    """Start the forkserver (once per process) with ``threads`` BLAS/OpenMP threads in its environment
+    where the user set none: the libraries read them when the preloaded modules import them, and every
+    worker forked from it inherits them (N workers x all cores each would only fight over the cores)."""
+    from multiprocessing import forkserver
+
+    saved = {k: os.environ.get(k) for k in THREAD_VARIABLES}
+    for key in THREAD_VARIABLES:
+        os.environ.setdefault(key, str(threads))
+    try:
+        forkserver.ensure_running()
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
 @dataclass
 class _Job:
     stage: Stage
@@ -45,9 +67,10 @@ class _Job:
 class ProcessPool(Executor):
     name = "local"
 
-    def __init__(self, jobs: int, retries: int = 3) -> None:
+    def __init__(self, jobs: int, retries: int = 3, cpu_budget: int = 1) -> None:
         self.jobs = jobs
         self.retries = retries
+        self.cpu_budget = cpu_budget  # cores per worker (stages.common.cpus; and its BLAS/OpenMP threads)
         self._pool: ProcessPoolExecutor | None = None
         self._futures: dict[Future, _Job] = {}
         self._waiting: list[_Job] = []  # for the next pool, while the current one is broken
@@ -65,8 +88,9 @@ class ProcessPool(Executor):
         if self._pool is None:
             context = multiprocessing.get_context("forkserver")
             context.set_forkserver_preload(["pipeline.executors.worker", "pipeline.steps", "pipeline.steps.estimate_steps"])
+            _start_forkserver(self.cpu_budget)
             self._pool = ProcessPoolExecutor(self.jobs, mp_context=context, initializer=init_pool_worker,
-                                             initargs=(os.getpid(),))
+                                             initargs=(os.getpid(), self.cpu_budget))
         return self._pool
 
     def _discard_pool(self) -> None:

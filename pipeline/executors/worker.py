@@ -101,6 +101,22 @@ def _planned_unit(spec: StageSpec, unit_id: str, fingerprint: str, sequence: str
     return unit
 
 
+def _ray_budget() -> None:
+    """In a Ray worker, the unit's CPU budget is the CPUs its task was given."""
+    import sys
+
+    ray = sys.modules.get("ray")
+    if ray is None or not ray.is_initialized():
+        return
+    try:
+        cpus = ray.get_runtime_context().get_assigned_resources().get("CPU", 1.0)
+    except Exception:  # noqa: BLE001 - not inside a task
+        return
+    from stages.common.cpus import set_cpu_budget
+
+    set_cpu_budget(max(1, int(cpus)))
+
+
 def execute_unit(spec: StageSpec, unit_id: str, fingerprint: str, sequence: str | None = None) -> UnitOutcome:
     """Run the unit ``unit_id`` (of ``sequence``) of the stage ``spec`` describes; never raises for the
     unit's own errors."""
@@ -134,6 +150,7 @@ def execute_unit(spec: StageSpec, unit_id: str, fingerprint: str, sequence: str 
             return outcome(FAILED, error=f"the inputs changed while the command ran: planned as {fingerprint}, "
                                          f"the worker sees {unit.fingerprint}; run the command again")
         _set_name("sp-unit")
+        _ray_budget()
         try:
             result = unit.work()
         except Exception as exc:  # noqa: BLE001 - classified below as the sequential runner does
@@ -170,13 +187,23 @@ def _set_name(name: str) -> None:
         _prctl(_PR_SET_NAME, ctypes.c_char_p(name.encode()[:15]))
 
 
-def init_pool_worker(driver_pid: int) -> None:
+def init_pool_worker(driver_pid: int, cpu_budget: int = 1) -> None:
     """Pool worker start-up: a worker must not outlive the driver (a SIGKILLed driver leaves no worker
     writing into a run directory whose lock is free again), so the kernel kills it with its parent (the
-    forkserver, which exits with the driver) and a thread checks the driver itself every half second."""
+    forkserver, which exits with the driver) and a thread checks the driver itself every half second.
+    Its units get ``cpu_budget`` cores (torch and OpenCV threads too)."""
     global _in_pool
     _in_pool = True
     import signal
+
+    import cv2
+    import torch
+
+    from stages.common.cpus import set_cpu_budget
+
+    set_cpu_budget(cpu_budget)
+    torch.set_num_threads(cpu_budget)
+    cv2.setNumThreads(cpu_budget)
 
     _prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
     _set_name("sp-idle")

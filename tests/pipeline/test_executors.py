@@ -10,6 +10,8 @@ import importlib.util
 import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -19,9 +21,10 @@ import pyarrow as pa
 import pytest
 
 from pipeline.lock import RunDirLock
+from stages.common.cpus import available_cores
 from stages.synth import family_config, write_sequence
 
-from .helpers import cli, cli_subprocess, manifest_tables
+from .helpers import REPO, cli, cli_subprocess, manifest_tables
 
 HAS_RAY = importlib.util.find_spec("ray") is not None
 needs_ray = pytest.mark.skipif(not HAS_RAY, reason="Ray is not installed (pip install 'syncpose[ray]'); "
@@ -67,7 +70,7 @@ def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def reference(root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, pa.Table], dict[str, bytes]]:
     run = tmp_path_factory.mktemp("executors_ref") / "run"
-    done = _annotate(root, run)
+    done = _annotate(root, run, "--jobs", "1")
     assert done.returncode == 0, done.stderr[-3000:]
     return _comparable(manifest_tables(run)), _exports(run)
 
@@ -117,6 +120,24 @@ def test_jobs_2_equals_sequential_and_worker_logs_reach_the_run_log(root: Path, 
     log_text = "".join(p.read_text() for p in (run / "logs").glob("*.log"))
     assert "executor: local process pool, 2 jobs" in log_text
     assert "[features/rootsift-pass0/easy_a @ " in log_text  # a worker's own log line, tagged with the unit
+
+
+def test_default_annotate_uses_every_core_and_equals_jobs_1(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001
+    """No --jobs and no thread settings in the environment: two sequences on a pool of min(cores, 2) workers
+    (the pool gives each one BLAS/OpenMP thread), the same bytes as --jobs 1; the records say which worker
+    ran each unit."""
+    run = tmp_path / "run"
+    env = {k: v for k, v in os.environ.items() if k not in THREADS}
+    done = subprocess.run([sys.executable, "-m", "pipeline.cli", "annotate", "--dataset", "folder", "--root", str(root),
+                           "--run-dir", str(run), "--formats", "tum,colmap"], cwd=REPO, env=dict(env, PYTHONPATH=str(REPO)),
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    _assert_same(run, reference)
+    records = [json.loads(p.read_text()) for p in (run / "state").rglob("*.json")]
+    assert all(r["node"] and r["worker"] and r["attempts"] == 1 for r in records)
+    if available_cores() >= 2:
+        assert "2 sequences: a process pool of" in done.stderr
+        assert len({r["worker"] for r in records}) >= 2  # units ran in more than one process
 
 
 def test_a_pool_worker_killed_mid_unit_is_retried(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001

@@ -9,12 +9,13 @@ the filesystem every node shares.
   before any unit runs anywhere.
 
 No timing races: the test waits on observable state (completion records, the worker processes of a node's
-raylet), each wait bounded; the unit the node is removed under is frozen first (SIGSTOP), so it cannot
-finish in between.
+raylet), each wait bounded; the worker running a unit on the node is frozen first (SIGSTOP), so its unit
+cannot finish before the node is gone.
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
 import os
@@ -83,6 +84,20 @@ def _children_running_units(parent: int) -> list[int]:
     return pids
 
 
+def _freeze_a_busy_worker(node: Any) -> int | None:
+    """SIGSTOP a worker of ``node`` that runs a unit, so the unit cannot finish; its pid, or None when the
+    worker was found idle once stopped (its title is its own: read after the stop, it cannot change)."""
+    for pid in _children_running_units(_raylet_pid(node)):
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            if Path(f"/proc/{pid}/cmdline").read_bytes().startswith(b"ray::execute_unit"):
+                return pid
+        except OSError:
+            pass
+        os.kill(pid, signal.SIGCONT)
+    return None
+
+
 def _raylet_pid(node: Any) -> int:
     return node.all_processes["raylet"][0].process.pid
 
@@ -139,10 +154,12 @@ def _check_lost_node_run(root: Path, reference: Any, run: Path, workers: int) ->
         try:
             _wait_for("a unit recorded as done on the first worker node",
                       lambda: any(r["node"] == victim.node_id and r["status"] == "done" for r in _records(run)), proc)
-            busy = _wait_for("a unit running on the first worker node",
-                             lambda: _children_running_units(_raylet_pid(victim)), proc)
-            os.kill(busy[0], signal.SIGSTOP)  # it cannot finish now: the node goes with the unit in it
-            cluster.remove_node(victim)
+            frozen = _wait_for("a unit running on the first worker node", lambda: _freeze_a_busy_worker(victim), proc)
+            try:
+                cluster.remove_node(victim)
+            finally:
+                with contextlib.suppress(ProcessLookupError):  # stopped, it cannot see its raylet go: end it
+                    os.kill(frozen, signal.SIGKILL)
             out, err = proc.communicate(timeout=300)
         finally:
             if proc.poll() is None:
@@ -195,3 +212,38 @@ def test_a_node_with_another_syncpose_version_is_refused_before_any_unit(root: P
     assert f"node {nodes[0].node_id}" in done.stderr
     assert "syncpose 9.9.9 is installed there, the driver runs" in done.stderr
     assert not _records(run), "a unit ran before the check"
+
+
+def _private_mounts_work() -> bool:
+    try:
+        return subprocess.run(["unshare", "--mount", "true"], capture_output=True, timeout=30).returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        return False
+
+
+def test_nodes_without_the_dataset_path_are_refused_before_any_unit(root: Path, cluster_env, tmp_path: Path) -> None:  # noqa: ANN001
+    """The driver sees the dataset on a mount of its own (a private mount namespace: a tmpfs only it sees,
+    as when the dataset sits on a disk of the driver's machine and not on the shared filesystem); the nodes
+    do not: the run stops at start-up naming the nodes and the path; no unit ran."""
+    if not _private_mounts_work():
+        pytest.skip("needs `unshare --mount` (root or CAP_SYS_ADMIN) to give the driver a mount the nodes lack")
+    mount = tmp_path / "driver_only"
+    mount.mkdir()
+    private_root = mount / "data"
+    run = tmp_path / "run"
+    cluster, nodes = _start_cluster(1)
+    try:
+        command = (f"mount -t tmpfs syncpose-test {mount} && cp -r {root} {private_root} && exec {sys.executable} -m "
+                   f"pipeline.cli annotate --dataset folder --root {private_root} --run-dir {run} --formats tum "
+                   f"--executor ray --ray-address {cluster.address}")
+        done = subprocess.run(["unshare", "--mount", "--propagation", "private", "sh", "-c", command], cwd=REPO,
+                              env=dict(os.environ, PYTHONPATH=str(REPO), **THREADS), capture_output=True, text=True,
+                              timeout=300)
+    finally:
+        cluster.shutdown()
+    assert done.returncode == 2, done.stderr[-3000:]
+    for node in [cluster.head_node, *nodes]:
+        assert f"node {node.node_id}" in done.stderr
+    assert f"the dataset root {private_root} does not exist there" in done.stderr
+    assert not _records(run), "a unit ran before the check"
+    assert not any(mount.iterdir())  # the driver's tmpfs went with its namespace
