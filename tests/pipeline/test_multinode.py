@@ -232,6 +232,7 @@ def test_nodes_without_the_dataset_path_are_refused_before_any_unit(root: Path, 
     private_root = mount / "data"
     run = tmp_path / "run"
     cluster, nodes = _start_cluster(1)
+    node_ids = [cluster.head_node.node_id, *(n.node_id for n in nodes)]
     try:
         command = (f"mount -t tmpfs syncpose-test {mount} && cp -r {root} {private_root} && exec {sys.executable} -m "
                    f"pipeline.cli annotate --dataset folder --root {private_root} --run-dir {run} --formats tum "
@@ -242,8 +243,8 @@ def test_nodes_without_the_dataset_path_are_refused_before_any_unit(root: Path, 
     finally:
         cluster.shutdown()
     assert done.returncode == 2, done.stderr[-3000:]
-    for node in [cluster.head_node, *nodes]:
-        assert f"node {node.node_id}" in done.stderr
+    for node_id in node_ids:
+        assert f"node {node_id}" in done.stderr
     assert f"the dataset root {private_root} does not exist there" in done.stderr
     assert not _records(run), "a unit ran before the check"
     assert not any(mount.iterdir())  # the driver's tmpfs went with its namespace
