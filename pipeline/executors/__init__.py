@@ -144,7 +144,7 @@ def make_executor(kind: ExecutorKind | str = ExecutorKind.local, jobs: int | Non
             from .auto import AutoExecutor
 
             return AutoExecutor(available_cores(), retries=retries)
-        jobs = 0 if kind is ExecutorKind.ray else 1  # Ray: all the CPUs of the instance
+        jobs = 1  # Ray: all the CPUs of the instance (a local one) or of the cluster
     elif jobs < 1:
         raise ValueError(f"--jobs must be at least 1, got {jobs}")
     if kind is ExecutorKind.ray:
@@ -153,7 +153,6 @@ def make_executor(kind: ExecutorKind | str = ExecutorKind.local, jobs: int | Non
         from .ray_executor import RayExecutor
 
         return RayExecutor(address=ray_address, num_cpus=jobs if jobs > 1 else None, retries=retries)
-    jobs = max(1, jobs)
     if ray_address is not None:
         raise ValueError("--ray-address goes with --executor ray")
     if jobs > 1:

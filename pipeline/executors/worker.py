@@ -187,10 +187,30 @@ def _set_name(name: str) -> None:
         _prctl(_PR_SET_NAME, ctypes.c_char_p(name.encode()[:15]))
 
 
+def driver_alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs. A SIGKILLed driver stays a zombie until its parent reaps it (a
+    parent reading its pipes first, as ``subprocess.run`` does, reaps it only once every writer is gone,
+    and the workers are writers): a zombie counts as dead. The forkserver's death does not tell, since it
+    lives as long as any worker holds its alive pipe."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except FileNotFoundError:
+        return False
+    except (OSError, IndexError):  # no /proc (not Linux): ask the kernel
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:
+            pass
+        return True
+
+
 def init_pool_worker(driver_pid: int, cpu_budget: int = 1) -> None:
     """Pool worker start-up: a worker must not outlive the driver (a SIGKILLed driver leaves no worker
     writing into a run directory whose lock is free again), so the kernel kills it with its parent (the
-    forkserver, which exits with the driver) and a thread checks the driver itself every half second.
+    forkserver) and a thread checks the driver itself every half second (:func:`driver_alive`).
     Its units get ``cpu_budget`` cores (torch and OpenCV threads too)."""
     global _in_pool
     _in_pool = True
@@ -211,11 +231,7 @@ def init_pool_worker(driver_pid: int, cpu_budget: int = 1) -> None:
     def watch() -> None:
         while True:
             time.sleep(0.5)
-            try:
-                os.kill(driver_pid, 0)
-            except ProcessLookupError:
+            if not driver_alive(driver_pid):
                 os._exit(1)
-            except PermissionError:
-                pass
 
     threading.Thread(target=watch, name="driver-watch", daemon=True).start()

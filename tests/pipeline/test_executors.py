@@ -149,6 +149,18 @@ def test_a_pool_worker_killed_mid_unit_is_retried(root: Path, reference, tmp_pat
     _assert_same(run, reference)
 
 
+def test_pool_driver_killed_mid_run_leaves_no_worker_and_the_rerun_finishes(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001
+    """A SIGKILLed driver is a zombie until its parent reaps it, and ``subprocess.run`` reaps only once the
+    pipes close: the pool workers must count a zombie driver as dead and exit, or this call would hang."""
+    run = tmp_path / "run"
+    killed = _annotate(root, run, "--jobs", "2", env={"SYNCPOSE_FAULT": "after-work@5"})
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
+    resumed = _annotate(root, run, "--jobs", "2")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert resumed.stderr.count("Skipping ") >= 4
+    _assert_same(run, reference)
+
+
 def test_the_run_directory_lock_still_refuses_a_second_writer(root: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
     other = RunDirLock(run)
