@@ -1,7 +1,10 @@
 """Executors: where the units of a stage run. The runner decides what runs; an executor only runs it.
 
-- ``local`` (the default): one unit after another in this process, as the runner always did; with
-  ``--jobs N`` (N > 1) a local process pool (:class:`ProcessPool`).
+- ``local`` (the default): without ``--jobs``, :class:`~pipeline.executors.auto.AutoExecutor`: a stage (or
+  chain of stages) with several sequences runs on a process pool of min(cores, sequences) workers, one with
+  a single sequence runs in this process with every core (the features stage then extracts frame chunks
+  in parallel); ``--jobs 1``: one unit after another in this process on one core, as the runner always
+  did; ``--jobs N`` (N > 1) a local process pool of N workers (:class:`ProcessPool`).
 - ``ray``: units as Ray tasks, on a local Ray instance started (and shut down) by the command, or on an
   existing cluster (``--ray-address auto|HOST:PORT``). Ray is an optional extra: ``pip install 'syncpose[ray]'``.
 
@@ -57,6 +60,10 @@ class Executor(ABC):
     def capacity(self) -> int:
         return 1
 
+    def expect(self, parallel: int) -> None:
+        """The runner's hint before a stage or chain: at most ``parallel`` units can usefully run side by
+        side (its sequences). Nothing is in flight when it is called. Most executors ignore it."""
+
     @abstractmethod
     def submit(self, stage: Stage, unit: Unit, store: StateStore, report: StageReport) -> None:
         """Start ``unit`` of ``stage`` (or queue it); it is recorded into ``store`` and ``report``."""
@@ -90,6 +97,25 @@ class Executor(ABC):
 
     def close(self) -> None:
         """Release what the executor started (idempotent)."""
+        self.sweep_lost()
+
+    def note_lost(self, store: StateStore) -> None:
+        """A unit's worker was lost mid-unit: its half-written temporaries stay in ``store``'s run
+        directory until :meth:`sweep_lost` (at close, when nothing of this command runs any more)."""
+        lost = self.__dict__.setdefault("_lost_roots", set())
+        lost.add(store.layout.root)
+
+    def sweep_lost(self) -> None:
+        """Remove the temporaries lost workers left (the command still holds the run-directory lock)."""
+        import logging
+
+        from ..runner import remove_stale_temporaries
+
+        for root in sorted(self.__dict__.pop("_lost_roots", set())):
+            removed = remove_stale_temporaries(root)
+            if removed:
+                logging.getLogger("syncpose.pipeline").info(
+                    "removed %d temporary file(s) left in %s by lost workers", removed, root)
 
     def describe(self) -> str:
         return self.name
@@ -105,12 +131,21 @@ def ray_available() -> bool:
     return importlib.util.find_spec("ray") is not None
 
 
-def make_executor(kind: ExecutorKind | str = ExecutorKind.local, jobs: int = 1, ray_address: str | None = None,
+def make_executor(kind: ExecutorKind | str = ExecutorKind.local, jobs: int | None = 1, ray_address: str | None = None,
                   retries: int = 3) -> Executor:
-    """The executor for ``--executor/--jobs/--ray-address/--retries``; raises ExecutorUnavailable for Ray
-    when it is not installed (checked now, before any unit runs)."""
+    """The executor for ``--executor/--jobs/--ray-address/--retries`` (``jobs`` None: chosen per stage from
+    the cores and the sequences); raises ExecutorUnavailable for Ray when it is not installed (checked now,
+    before any unit runs)."""
     kind = ExecutorKind(kind)
-    if jobs < 1:
+    if jobs is None:
+        if kind is ExecutorKind.local and ray_address is None:
+            from stages.common.cpus import available_cores
+
+            from .auto import AutoExecutor
+
+            return AutoExecutor(available_cores(), retries=retries)
+        jobs = 1  # Ray: all the CPUs of the instance (a local one) or of the cluster
+    elif jobs < 1:
         raise ValueError(f"--jobs must be at least 1, got {jobs}")
     if kind is ExecutorKind.ray:
         if not ray_available():

@@ -46,7 +46,22 @@ class UnitOutcome:
     error: str | None = None
     storage: BaseException | None = None  # the StorageError that must stop the command
     logs: list[tuple[int, str, str]] = field(default_factory=list)  # (level, logger name, message)
-    worker: str = ""
+    worker: str = ""  # host:pid
+    node: str = ""  # the Ray node id in a Ray worker, else the host name
+
+
+def node_id() -> str:
+    """The node this process runs on: its Ray node id inside a Ray worker (host names repeat on a test
+    cluster and say nothing about which raylet ran a task), else the host name."""
+    import sys
+
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        try:
+            return str(ray.get_runtime_context().get_node_id())
+        except Exception:  # noqa: BLE001 - a driver-side call outside a task: fall back to the host
+            pass
+    return socket.gethostname()
 
 
 class _Capture(logging.Handler):
@@ -86,11 +101,28 @@ def _planned_unit(spec: StageSpec, unit_id: str, fingerprint: str, sequence: str
     return unit
 
 
+def _ray_budget() -> None:
+    """In a Ray worker, the unit's CPU budget is the CPUs its task was given."""
+    import sys
+
+    ray = sys.modules.get("ray")
+    if ray is None or not ray.is_initialized():
+        return
+    try:
+        cpus = ray.get_runtime_context().get_assigned_resources().get("CPU", 1.0)
+    except Exception:  # noqa: BLE001 - not inside a task
+        return
+    from stages.common.cpus import set_cpu_budget
+
+    set_cpu_budget(max(1, int(cpus)))
+
+
 def execute_unit(spec: StageSpec, unit_id: str, fingerprint: str, sequence: str | None = None) -> UnitOutcome:
     """Run the unit ``unit_id`` (of ``sequence``) of the stage ``spec`` describes; never raises for the
     unit's own errors."""
     start = time.perf_counter()
     worker = f"{socket.gethostname()}:{os.getpid()}"
+    node = node_id()
     capture = _Capture()
     logger = logging.getLogger("syncpose")
     saved = (logger.level, logger.propagate)
@@ -100,7 +132,7 @@ def execute_unit(spec: StageSpec, unit_id: str, fingerprint: str, sequence: str 
 
     def outcome(status: str, **fields: object) -> UnitOutcome:
         return UnitOutcome(unit_id, status, time.perf_counter() - start, logs=capture.records, worker=worker,
-                           **fields)  # type: ignore[arg-type]
+                           node=node, **fields)  # type: ignore[arg-type]
 
     try:
         try:
@@ -118,6 +150,7 @@ def execute_unit(spec: StageSpec, unit_id: str, fingerprint: str, sequence: str 
             return outcome(FAILED, error=f"the inputs changed while the command ran: planned as {fingerprint}, "
                                          f"the worker sees {unit.fingerprint}; run the command again")
         _set_name("sp-unit")
+        _ray_budget()
         try:
             result = unit.work()
         except Exception as exc:  # noqa: BLE001 - classified below as the sequential runner does
@@ -154,13 +187,43 @@ def _set_name(name: str) -> None:
         _prctl(_PR_SET_NAME, ctypes.c_char_p(name.encode()[:15]))
 
 
-def init_pool_worker(driver_pid: int) -> None:
+def driver_alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs. A SIGKILLed driver stays a zombie until its parent reaps it (a
+    parent reading its pipes first, as ``subprocess.run`` does, reaps it only once every writer is gone,
+    and the workers are writers): a zombie counts as dead. The forkserver's death does not tell, since it
+    lives as long as any worker holds its alive pipe."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except FileNotFoundError:
+        return False
+    except (OSError, IndexError):  # no /proc (not Linux): ask the kernel
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:
+            pass
+        return True
+
+
+def init_pool_worker(driver_pid: int, cpu_budget: int = 1) -> None:
     """Pool worker start-up: a worker must not outlive the driver (a SIGKILLed driver leaves no worker
     writing into a run directory whose lock is free again), so the kernel kills it with its parent (the
-    forkserver, which exits with the driver) and a thread checks the driver itself every half second."""
+    forkserver) and a thread checks the driver itself every half second (:func:`driver_alive`).
+    Its units get ``cpu_budget`` cores (torch and OpenCV threads too)."""
     global _in_pool
     _in_pool = True
     import signal
+
+    import cv2
+    import torch
+
+    from stages.common.cpus import set_cpu_budget
+
+    set_cpu_budget(cpu_budget)
+    torch.set_num_threads(cpu_budget)
+    cv2.setNumThreads(cpu_budget)
 
     _prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
     _set_name("sp-idle")
@@ -168,11 +231,7 @@ def init_pool_worker(driver_pid: int) -> None:
     def watch() -> None:
         while True:
             time.sleep(0.5)
-            try:
-                os.kill(driver_pid, 0)
-            except ProcessLookupError:
+            if not driver_alive(driver_pid):
                 os._exit(1)
-            except PermissionError:
-                pass
 
     threading.Thread(target=watch, name="driver-watch", daemon=True).start()
