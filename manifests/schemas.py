@@ -166,6 +166,13 @@ QUALITY = pa.schema(
         pa.field("runtime_s", pa.float64()),
         pa.field("likely_failed", pa.bool_(), nullable=False),
         pa.field("reason", pa.string()),  # why it is likely failed; null otherwise
+        # Dense joint refinement and self-calibration (stages.refine.joint); null when it did not run.
+        pa.field("refinement_reason", pa.string()),  # why the kept refinement won (held-aside, depth residual)
+        pa.field("calib_offset_m", pa.float64()),  # |t| of colour_from_depth
+        pa.field("calib_offset_deg", pa.float64()),  # its rotation angle
+        pa.field("calib_colour_from_depth", MATRIX4),  # the estimated rigid offset (depth camera -> colour camera)
+        pa.field("calib_depth_scale", pa.float64()),  # world metres per sensor metre
+        pa.field("calib_time_offset_s", pa.float64()),  # depth image taken at its timestamp + this
     ]
 )
 
@@ -197,7 +204,9 @@ CHECKPOINTS = pa.schema(
 #: Nullable columns added to a kind within the current schema version: files written before read them as
 #: null instead of being refused (a full version bump would make every run directory re-ingest).
 ADDED_COLUMNS: dict[str, frozenset[str]] = {
-    "quality": frozenset({"depth_agreement", "poses_from_pass", "depth_residual", "depth_residual_rejected"})}
+    "quality": frozenset({"depth_agreement", "poses_from_pass", "depth_residual", "depth_residual_rejected",
+                          "refinement_reason", "calib_offset_m", "calib_offset_deg", "calib_colour_from_depth",
+                          "calib_depth_scale", "calib_time_offset_s"})}
 
 #: Every manifest kind by name. Later stages register theirs with :func:`register_schema`.
 SCHEMAS: dict[str, pa.Schema] = {

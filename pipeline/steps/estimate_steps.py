@@ -235,8 +235,9 @@ class RefineStep(EstimatorStep):
             frame_pairs = np.stack([pairs.column("i").to_numpy(), pairs.column("j").to_numpy()], axis=1)
             intrinsics = np.stack([frames.column(c).to_numpy() for c in ("fx", "fy", "cx", "cy")], axis=1)
             registered = np.array([k != "interpolated" for k in kinds])
+            frame_rows = frames.to_pylist()
             outcome = refine_sequence(store, frames.column("timestamp").to_numpy(), intrinsics, poses, registered,
-                                      frame_pairs.reshape(-1, 2), matches, self.conf.refine)
+                                      frame_pairs.reshape(-1, 2), matches, self.conf.refine, frames=frame_rows)
             runtime = time.perf_counter() - start + sum(
                 float(read_metadata(p).get("runtime_s", 0.0)) for p in (
                     layout.features(self.label, sequence), layout.pairs(self.label, "match", sequence),
@@ -244,14 +245,14 @@ class RefineStep(EstimatorStep):
             world_from_cam = orthonormalize(outcome.world_from_cam)
             confidence = synced.column("confidence").to_numpy()
             stats = json.loads(read_metadata(layout.sync_poses(self.label, sequence)).get("stats", "{}"))
-            frame_rows = frames.to_pylist()
             stats["depth_agreement"] = depth_agreement(frame_rows, outcome.world_from_cam, registered,
                                                        gap=self.conf.quality.agreement_gap)
             quality = self.conf.quality.judge(stats)
             quality_row = {"sequence": sequence, "method": self.conf.features.backend, "pass": self.pass_,
                            **{k: stats.get(k) for k in QUALITY_FROM_SYNC}, "depth_agreement": stats["depth_agreement"],
                            "refinement": outcome.kept, "refinement_gain": outcome.gain,
-                           "poses_from_pass": self.pass_, "runtime_s": runtime, **quality}
+                           "poses_from_pass": self.pass_, "runtime_s": runtime, **calibration_columns(outcome),
+                           **quality}
             choice_note = ""
             earlier = read_manifest(layout.poses(previous, sequence), "poses") if previous is not None else None
             if earlier is not None and earlier.num_rows != frames.num_rows:
@@ -294,6 +295,19 @@ class RefineStep(EstimatorStep):
         label = estimate_label(self.conf.features.backend, self.pass_ - 1)
         paths = (self.ctx.layout.poses(label, sequence), self.ctx.layout.quality(label, sequence))
         return label if all(p.exists() for p in paths) else None
+
+
+def calibration_columns(outcome) -> dict[str, Any]:  # noqa: ANN001 - stages.refine.refine.RefineOutcome
+    """The quality manifest's self-calibration block: the joint refinement's estimate (null when it did not
+    run) and why the kept refinement won."""
+    calib = outcome.calibration
+    columns: dict[str, Any] = {"refinement_reason": outcome.reason}
+    if calib is None:
+        return columns
+    columns.update(calib_offset_m=calib.offset_m(), calib_offset_deg=calib.offset_deg(),
+                   calib_colour_from_depth=[float(v) for v in np.asarray(calib.colour_from_depth).ravel()],
+                   calib_depth_scale=calib.depth_scale, calib_time_offset_s=calib.time_offset_s)
+    return columns
 
 
 QUALITY_FROM_SYNC = ("num_frames", "min_pairs", "share_with_min_pairs", "median_residual_m", "median_residual_deg",

@@ -9,16 +9,22 @@ between the refined neighbours.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from stages.common.errors import InputError
 from stages.common.feature_store import FeatureStore
 from stages.common.poses import interpolate_missing
+from stages.common.rgbd import Camera, load_depth
 
 from .bundle import BundleConfig, bundle_adjust
+from .consistency import pair_residuals
 from .holdout import holdout_error, holdout_triangulation_error, split_holdout
+from .joint import Calibration, JointConfig, dense_frame, depth_trajectory, joint_adjust, undistort_depth
 from .tracks import build_tracks
 
 log = logging.getLogger("syncpose.refine")
@@ -45,6 +51,15 @@ class RefineConfig:
     max_step_change_ratio: float = 0.5  # relative translation by at most this (+ this share of the step)
     max_step_change_deg: float = 5.0  # and the relative rotation by at most this
     seed: int = 0
+    # The dense joint refinement (stages.refine.joint) as a third candidate; kept only when it passes the
+    # step guard, does not raise the depth-free held-aside error by more than joint_pixel_tolerance (relative)
+    # and lowers the dense depth residual of the kept candidate by joint_min_gain, consistently over frame
+    # pairs (paired t statistic <= -joint_min_t).
+    joint_enabled: bool = True
+    joint: JointConfig = field(default_factory=JointConfig)
+    joint_pixel_tolerance: float = 0.05
+    joint_min_gain: float = 0.02
+    joint_min_t: float = 2.0
 
     def __post_init__(self) -> None:
         if self.method not in ("bundle", "none"):
@@ -56,10 +71,13 @@ class RefineConfig:
 @dataclass
 class RefineOutcome:
     world_from_cam: np.ndarray
-    kept: str  # "bundle" or "none"
+    kept: str  # "joint", "bundle" or "none"
     gain: float | None  # held-aside error before / after (None when not measured)
     before: float | None
     after: float | None
+    reason: str | None = None  # why the kept candidate won (or why the dense joint one did not)
+    calibration: Calibration | None = None  # the joint refinement's estimate (also when not kept)
+    joint_world_from_cam: np.ndarray | None = None  # [N x 4 x 4] the joint candidate (also when not kept)
 
 
 def largest_step_change(before: np.ndarray, after: np.ndarray, registered: np.ndarray, config: RefineConfig
@@ -83,14 +101,17 @@ def largest_step_change(before: np.ndarray, after: np.ndarray, registered: np.nd
 
 def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.ndarray, world_from_cam: np.ndarray,
                     registered: np.ndarray, pair_frames: np.ndarray, pair_matches: list[np.ndarray],
-                    config: RefineConfig) -> RefineOutcome:
+                    config: RefineConfig, frames: list[dict[str, Any]] | None = None) -> RefineOutcome:
     """world_from_cam [N x 4 x 4] synchronized poses, registered [N] bool, intrinsics [N x 4],
-    pair_frames [P x 2] with pair_matches[p] [M_p x 2] inlier keypoint indices -> RefineOutcome"""
+    pair_frames [P x 2] with pair_matches[p] [M_p x 2] inlier keypoint indices -> RefineOutcome.
+
+    frames: the rows of the frames manifest (depth maps, depth timestamps); with them and
+    ``config.joint_enabled`` the dense joint refinement is tried as a third candidate."""
     if config.method == "none" or registered.sum() < 2 or len(pair_frames) == 0:
-        return RefineOutcome(world_from_cam, "none", None, None, None)
+        return RefineOutcome(world_from_cam, "none", None, None, None, "nothing to refine")
     tracks = build_tracks(pair_frames, pair_matches)
     if tracks.num_tracks < 10:
-        return RefineOutcome(world_from_cam, "none", None, None, None)
+        return RefineOutcome(world_from_cam, "none", None, None, None, "fewer than 10 tracks")
     train, held = split_holdout(tracks, config.holdout_fraction, config.seed)
 
     def pixels(frame: np.ndarray, keypoint: np.ndarray) -> np.ndarray:
@@ -107,17 +128,28 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
 
     fixed = ~registered
     fixed[int(np.flatnonzero(registered)[0])] = True  # the first registered frame holds the gauge
+    sparse = _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score, fixed,
+                               config)
+    if frames is None or not config.joint_enabled:
+        return sparse
+    return _joint_candidate(sparse, world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score,
+                            fixed, pair_frames, frames, config)
+
+
+def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score, fixed,
+                      config: RefineConfig) -> RefineOutcome:
+    """The sparse bundle adjustment, kept over the synchronized poses when the held-aside checks drop."""
     before = score(world_from_cam)
     result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=config.bundle)
     refined = result.world_from_cam
     if not np.isfinite(refined[registered]).all():
         log.warning("bundle adjustment produced non-finite poses; kept the synchronized ones")
-        return RefineOutcome(world_from_cam, "none", None, before, None)
+        return RefineOutcome(world_from_cam, "none", None, before, None, "bundle adjustment not finite")
     refined = interpolate_missing(refined, timestamps, registered)
     jump = largest_step_change(world_from_cam, refined, registered, config)
     if jump is not None:
         log.warning("bundle adjustment moved %s; kept the synchronized poses", jump)
-        return RefineOutcome(world_from_cam, "none", None, None, None)
+        return RefineOutcome(world_from_cam, "none", None, None, None, f"bundle adjustment moved {jump}")
     after = score(refined)
     used = ~np.isnan(before) | ~np.isnan(after)
     keep = bool(used.any()) and bool(np.all(after[used] < before[used] * (1.0 - config.min_gain)))
@@ -125,5 +157,80 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
     gain = float(before[first] / after[first]) if used.any() and after[first] > 0 else None
     log.info("bundle adjustment: held-aside error (pixels, depth) %s -> %s px (%s), %d tracks, %.1f s",
              np.round(before, 3), np.round(after, 3), "kept" if keep else "not kept", result.num_tracks, result.seconds)
+    why = (f"held-aside error (pixels, depth) {np.round(before, 3).tolist()} -> {np.round(after, 3).tolist()} px: "
+           f"bundle {'kept' if keep else 'not kept'}")
     return RefineOutcome(refined if keep else world_from_cam, "bundle" if keep else "none", gain,
-                         float(before[first]), float(after[first]))
+                         float(before[first]), float(after[first]), why)
+
+
+def choose_joint(pixel_kept: float, pixel_joint: float, joint_residuals: np.ndarray, kept_residuals: np.ndarray,
+                 config: RefineConfig) -> tuple[bool, str]:
+    """Whether the joint candidate replaces the kept one, and why (ground-truth free).
+
+    pixel_*: the depth-free held-aside error (px; NaN = not measured); *_residuals: [P] per-frame-pair dense
+    depth residuals of the two trajectories on the same pairs (empty = not computed). The joint candidate must
+    not raise the depth-free error by more than ``joint_pixel_tolerance`` (the depth maps cannot vouch for
+    themselves: that check does not read them) and must lower the depth residual by ``joint_min_gain``,
+    consistently over the pairs (paired t <= -``joint_min_t``)."""
+    if np.isfinite(pixel_kept) and not pixel_joint <= (1.0 + config.joint_pixel_tolerance) * pixel_kept:
+        return False, f"depth-free held-aside error {pixel_kept:.3f} -> {pixel_joint:.3f} px"
+    if joint_residuals.size == 0:
+        return False, "no frame pairs overlap for the depth residual"
+    diff = joint_residuals - kept_residuals
+    spread = diff.std(ddof=1) / np.sqrt(diff.size) if diff.size > 1 else 0.0
+    t = float(diff.mean() / spread) if spread > 0 else 0.0
+    better = bool(joint_residuals.mean() <= (1.0 - config.joint_min_gain) * kept_residuals.mean()
+                  and t <= -config.joint_min_t)
+    return better, (f"depth-free held-aside error {pixel_kept:.3f} -> {pixel_joint:.3f} px, depth residual "
+                    f"{kept_residuals.mean():.4f} -> {joint_residuals.mean():.4f} (t {t:+.1f})")
+
+
+def _dense_frames(frames: list[dict[str, Any]], config: JointConfig):  # noqa: ANN202
+    """frame index -> DenseFrame (None where the depth map cannot be read: that frame gets no dense terms)."""
+    undistort: dict[Camera, Any] = {}  # one undistortion map per camera model, not per frame
+
+    def load(f: int):  # noqa: ANN202
+        camera = Camera.from_row(frames[f])
+        if camera not in undistort:
+            undistort[camera] = undistort_depth(camera)
+        try:
+            depth = load_depth(frames[f])
+        except InputError as exc:
+            log.warning("joint refinement: %s; frame %d gets no dense terms", exc, f)
+            return None
+        return dense_frame(depth, camera.intrinsics(), config, undistort[camera])
+    return load
+
+
+def _joint_candidate(kept: RefineOutcome, world_from_cam, timestamps, intrinsics, registered, train, pixels, depths,
+                     score, fixed, pair_frames, frames, config: RefineConfig) -> RefineOutcome:
+    """The dense joint refinement against the candidate kept so far (synchronized or sparse)."""
+    depth_ts = np.array([float(r.get("depth_timestamp", r["timestamp"])) for r in frames])
+    edges = np.asarray(pair_frames, dtype=np.int64).reshape(-1, 2)
+    edges = edges[registered[edges[:, 0]] & registered[edges[:, 1]]]
+    result = joint_adjust(kept.world_from_cam, intrinsics, train, pixels, depths, _dense_frames(frames, config.joint),
+                          edges, timestamps, depth_ts, fixed=fixed, config=config.joint)
+    calib = result.calibration
+    refined = result.world_from_cam
+    if not np.isfinite(refined[registered]).all():
+        return dataclasses.replace(kept, reason=f"{kept.reason}; joint not finite", calibration=calib)
+    refined = interpolate_missing(refined, timestamps, registered)
+    kept = dataclasses.replace(kept, joint_world_from_cam=refined)
+    jump = largest_step_change(world_from_cam, refined, registered, config)
+    if jump is not None:
+        log.warning("joint refinement moved %s; not kept", jump)
+        return dataclasses.replace(kept, reason=f"{kept.reason}; joint moved {jump}", calibration=calib)
+    pixel_kept, pixel_joint = score(kept.world_from_cam)[0], score(refined)[0]
+    joint_res = kept_res = np.zeros(0)
+    if not np.isfinite(pixel_kept) or pixel_joint <= (1.0 + config.joint_pixel_tolerance) * pixel_kept:
+        # each trajectory scored with its own model of where the depth camera was (only when it can matter)
+        joint_res, kept_res = pair_residuals(frames, [depth_trajectory(refined, timestamps, depth_ts, calib),
+                                                      depth_trajectory(kept.world_from_cam, timestamps, depth_ts,
+                                                                       Calibration())])
+    better, why = choose_joint(pixel_kept, pixel_joint, joint_res, kept_res, config)
+    log.info("joint refinement vs %s: %s: %s", kept.kept, why, "kept" if better else "not kept")
+    if not better:
+        return dataclasses.replace(kept, calibration=calib, reason=f"{kept.reason}; joint not kept: {why}")
+    gain = float(pixel_kept / pixel_joint) if pixel_joint > 0 else None
+    return RefineOutcome(refined, "joint", gain, float(pixel_kept), float(pixel_joint),
+                         f"joint kept over {kept.kept}: {why}", calib, refined)
