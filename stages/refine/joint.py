@@ -99,14 +99,17 @@ class JointConfig:
     max_normal_angle_deg: float = 30.0
     min_depth_m: float = 0.2
     max_depth_m: float = 5.0
-    estimate_offset: bool = True  # the rigid colour_from_depth offset
+    # The rigid colour_from_depth offset: off by default. Only rotation between frames about varied axes makes it
+    # observable (between close frames the depth cameras move almost as the colour cameras do); on the TUM
+    # sample (registered depth) it came out at an implausible 45 mm / 2.4 deg. See docs/refinement.md.
+    estimate_offset: bool = False
     estimate_scale: bool = False  # not observable on its own (module docstring); off: s stays at 1
     estimate_time_offset: bool = True
     calibration_sigma_deg: float = 1.0  # priors: D's rotation, translation, log scale, time offset
     calibration_sigma_m: float = 0.02
     calibration_sigma_scale: float = 0.02
     calibration_sigma_s: float = 0.02
-    max_iterations: int = 8
+    max_iterations: int = 5  # it starts from the sparse bundle adjustment's poses: most of the gain comes early
     function_tolerance: float = 1e-5
     max_edges_per_frame: int = 4  # dense edges per frame, nearest in time first (the work stays linear)
 
@@ -162,15 +165,44 @@ class Calibration:
 class DenseFrame:
     """One frame's depth for the dense terms, undistorted to the pinhole model and decimated.
 
-    z: [h x w] metres (0 = invalid); normals: [h x w x 3] unit normals in the depth camera (0 = invalid);
-    k: [4] intrinsics at this resolution; samples: [S x 3] lifted sample points (scale 1, depth camera);
-    sample_normals: [S x 3]."""
+    z: [h x w] float32 metres (0 = invalid); smooth: [h x w] float32 box-smoothed depth (0 where the box is not
+    all valid), from which normals are taken where needed (:func:`_normals`); k: [4] intrinsics at this
+    resolution; samples: [S x 3] lifted sample points (scale 1, depth camera); sample_normals: [S x 3]."""
 
     z: np.ndarray
-    normals: np.ndarray
+    smooth: np.ndarray
     k: np.ndarray
     samples: np.ndarray
     sample_normals: np.ndarray
+
+
+def _lift(k: np.ndarray, rows: np.ndarray, cols: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """[K x 3] camera points of pixels (rows, cols [K]) with depths z [K], intrinsics k [K x 4] or [4]."""
+    k = np.broadcast_to(k, (len(z), 4))
+    return np.stack([(cols - k[:, 2]) / k[:, 0] * z, (rows - k[:, 3]) / k[:, 1] * z, z], 1)
+
+
+def _normals(get: Callable[[np.ndarray, np.ndarray], np.ndarray], raw: np.ndarray, k: np.ndarray, rows: np.ndarray,
+             cols: np.ndarray, h: int, w: int, r: int) -> np.ndarray:
+    """Unit normals [K x 3] towards the camera (0 = none: near the border, missing depth or a depth edge).
+
+    get(rows, cols) -> smoothed depth [K] at those pixels; raw: [K] raw depth at the pixels themselves;
+    k: [K x 4] intrinsics; rows, cols: [K] int pixels of an h x w map. Central differences over +-r pixels."""
+    ok = (rows >= r) & (rows < h - r) & (cols >= r) & (cols < w - r) & (raw > 0)
+    rr, cc = np.clip(rows, r, h - 1 - r), np.clip(cols, r, w - 1 - r)
+    zc, zr, zl, zd, zu = get(rr, cc), get(rr, cc + r), get(rr, cc - r), get(rr + r, cc), get(rr - r, cc)
+    near = np.stack([zr, zl, zd, zu], 1)
+    ok &= (zc > 0) & np.all(near > 0, axis=1)
+    ok &= np.all(np.abs(near - zc[:, None]) < 0.05 * r * zc[:, None] + 0.01, axis=1)  # no depth edge
+    rr, cc = rr.astype(np.float64), cc.astype(np.float64)
+    dx = _lift(k, rr, cc + r, zr) - _lift(k, rr, cc - r, zl)
+    dy = _lift(k, rr + r, cc, zd) - _lift(k, rr - r, cc, zu)
+    n = np.cross(dx, dy)
+    norm = np.linalg.norm(n, axis=1)
+    ok &= norm > 1e-12
+    n = n / np.where(ok, norm, 1.0)[:, None]
+    n *= np.where(np.einsum("ki,ki->k", n, _lift(k, rr, cc, zc)) > 0, -1.0, 1.0)[:, None]
+    return np.where(ok[:, None], n, 0.0)
 
 
 def dense_frame(depth: np.ndarray, intrinsics: np.ndarray, config: JointConfig,
@@ -179,45 +211,33 @@ def dense_frame(depth: np.ndarray, intrinsics: np.ndarray, config: JointConfig,
 
     undistort: maps the map to the ideal pinhole grid (e.g. :func:`undistort_depth`); None = already ideal.
     intrinsics: [4] fx, fy, cx, cy of the full-resolution pinhole camera ((0, 0) = centre of the top-left pixel).
+    Normals come from a (2r+1)^2 box-smoothed copy over +-r pixels: per-pixel differences of noisy depth
+    (sensor noise grows as z^2) give normals too noisy to carry a point-to-plane residual.
     """
-    depth = np.asarray(depth, dtype=np.float64)
+    import cv2
+
+    depth = np.asarray(depth, dtype=np.float32)
     if undistort is not None:
         depth = undistort(depth)
     step = config.depth_decimation
-    z = depth[::step, ::step].copy()
+    z = np.ascontiguousarray(depth[::step, ::step], dtype=np.float32)
     z[(z < config.min_depth_m) | (z > config.max_depth_m) | ~np.isfinite(z)] = 0.0
     fx, fy, cx, cy = np.asarray(intrinsics, dtype=np.float64)
     k = np.array([fx / step, fy / step, cx / step, cy / step])
-    h, w = z.shape
-    rows, cols = np.mgrid[0:h, 0:w].astype(np.float64)
-    points = np.stack([(cols - k[2]) / k[0] * z, (rows - k[3]) / k[1] * z, z], axis=-1)
-    # Normals from a smoothed copy (valid pixels only) over +-r pixels: per-pixel differences of noisy depth
-    # (sensor noise grows as z^2) give normals too noisy to carry a point-to-plane residual.
-    import cv2
-
     r = config.normal_radius
-    valid = (z > 0).astype(np.float64)
+    valid = (z > 0).astype(np.float32)
     box = (2 * r + 1, 2 * r + 1)
     weight = cv2.blur(valid, box)
-    zs = np.where(weight > 0.99, cv2.blur(z * valid, box) / np.maximum(weight, 1e-9), 0.0)
-    smooth = np.stack([(cols - k[2]) / k[0] * zs, (rows - k[3]) / k[1] * zs, zs], axis=-1)
-    normals = np.zeros_like(points)
-    inner = (slice(r, h - r), slice(r, w - r))
-    dx = smooth[r:h - r, 2 * r:] - smooth[r:h - r, :w - 2 * r]
-    dy = smooth[2 * r:, r:w - r] - smooth[:h - 2 * r, r:w - r]
-    n = np.cross(dx, dy)
-    norm = np.linalg.norm(n, axis=-1)
-    centre = zs[inner]
-    near = np.stack([zs[r:h - r, 2 * r:], zs[r:h - r, :w - 2 * r], zs[2 * r:, r:w - r], zs[:h - 2 * r, r:w - r]], -1)
-    ok = (centre > 0) & (z[inner] > 0) & np.all(near > 0, axis=-1) & (norm > 1e-12)
-    ok &= np.all(np.abs(near - centre[..., None]) < 0.05 * r * centre[..., None] + 0.01, axis=-1)  # no depth edge
-    n = n / np.where(norm > 0, norm, 1.0)[..., None]
-    n *= np.where(np.einsum("hwi,hwi->hw", n, points[inner]) > 0, -1.0, 1.0)[..., None]  # towards the camera
-    normals[inner] = np.where(ok[..., None], n, 0.0)
-    valid = np.flatnonzero(np.any(normals != 0, axis=-1).ravel())
-    stride = max(1, int(np.ceil(len(valid) / config.dense_samples)))
-    chosen = valid[::stride]
-    return DenseFrame(z, normals, k, points.reshape(-1, 3)[chosen], normals.reshape(-1, 3)[chosen])
+    smooth = np.where(weight > 0.999, cv2.blur(z * valid, box) / np.maximum(weight, 1e-6), 0.0).astype(np.float32)
+    h, w = z.shape
+    rows, cols = np.nonzero(z > 0)
+    stride = max(1, int(len(rows) // (2 * config.dense_samples)))  # twice the samples: some have no normal
+    rows, cols = rows[::stride], cols[::stride]
+    normals = _normals(lambda a, b: smooth[a, b].astype(np.float64), z[rows, cols], k[None], rows, cols, h, w, r)
+    good = np.flatnonzero(np.any(normals != 0, axis=1))
+    good = good[:: max(1, int(np.ceil(len(good) / config.dense_samples)))]
+    points = _lift(k, rows[good].astype(np.float64), cols[good].astype(np.float64), z[rows[good], cols[good]].astype(np.float64))
+    return DenseFrame(z, smooth, k, points, normals[good])
 
 
 def undistort_depth(camera) -> Callable[[np.ndarray], np.ndarray]:  # noqa: ANN001 - stages.common.rgbd.Camera
@@ -348,8 +368,11 @@ class _Window:
             inside = (y[sel, 2] > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
             value = np.zeros(len(sel))
             ok = np.flatnonzero(inside)
-            smooth = np.any(frame.normals[v[ok], u[ok]] != 0, axis=1)
-            value[ok[smooth]] = frame.z[v[ok[smooth]], u[ok[smooth]]]
+            raw = frame.z[v[ok], u[ok]].astype(np.float64)
+            normal = _normals(lambda a, b: frame.smooth[a, b].astype(np.float64), raw, frame.k[None], v[ok], u[ok], h, w,
+                              self.config.normal_radius)
+            smooth = np.any(normal != 0, axis=1)  # not on a depth edge
+            value[ok[smooth]] = raw[smooth]
             z[sel] = value
         self._set_depth(z)
 
@@ -391,12 +414,12 @@ class _Window:
                 logger.warning("joint refinement: depth maps of different sizes in one window; no dense terms")
             return
         (h, w), F = shapes.pop(), self.F
-        self.z_stack = np.zeros((F, h, w))
-        self.n_stack = np.zeros((F, h, w, 3))
+        self.z_stack = np.zeros((F, h, w), dtype=np.float32)
+        self.s_stack = np.zeros((F, h, w), dtype=np.float32)
         self.k_stack = np.ones((F, 4))
         for f, frame in enumerate(self.dense):
             if frame is not None:
-                self.z_stack[f], self.n_stack[f], self.k_stack[f] = frame.z, frame.normals, frame.k
+                self.z_stack[f], self.s_stack[f], self.k_stack[f] = frame.z, frame.smooth, frame.k
         usable = [e for e, (i, j) in enumerate(self.edges)
                   if self.dense[i] is not None and self.dense[j] is not None and len(self.dense[j].samples)]
         self.src_edge = np.concatenate([np.full(len(self.dense[self.edges[e, 1]].samples), e) for e in usable]) \
@@ -436,7 +459,10 @@ class _Window:
         v = np.rint(k[:, 1] * y[:, 1] / zt + k[:, 3]).astype(np.int64)
         _, h, w = self.z_stack.shape
         idx = np.flatnonzero(front & (u >= 0) & (u < w) & (v >= 0) & (v < h))
-        zq, nq = self.z_stack[i[idx], v[idx], u[idx]], self.n_stack[i[idx], v[idx], u[idx]]
+        zq = self.z_stack[i[idx], v[idx], u[idx]].astype(np.float64)
+        fi = i[idx]
+        nq = _normals(lambda a, b: self.s_stack[fi, a, b].astype(np.float64), zq, self.k_stack[fi], v[idx], u[idx], h,
+                      w, self.config.normal_radius)
         ok = (zq > 0) & np.any(nq != 0, axis=1)
         idx, zq, nq = idx[ok], zq[ok], nq[ok]
         kk = k[idx]
