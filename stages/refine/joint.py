@@ -84,10 +84,11 @@ NUM_CALIBRATION = 8  # rotation vector (3), translation (3) of colour_from_depth
 CALIBRATION_NAMES = ("rx", "ry", "rz", "tx", "ty", "tz", "log_scale", "time_offset")
 
 
-@dataclass(frozen=True)
+@dataclass
 class JointConfig:
     """Settings of :func:`joint_adjust` (see the module docstring for the model and the weights)."""
 
+    # windows, noise model and robust loss; the refine stage passes its own bundle settings here
     bundle: BundleConfig = field(default_factory=lambda: BundleConfig(window=200, overlap=50, loss="cauchy"))
     dense_weight: float = 1.0
     dense_points_per_edge: float = 100.0  # an edge direction weighs at most this many independent points

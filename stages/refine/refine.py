@@ -208,8 +208,9 @@ def _joint_candidate(kept: RefineOutcome, world_from_cam, timestamps, intrinsics
     depth_ts = np.array([float(r.get("depth_timestamp", r["timestamp"])) for r in frames])
     edges = np.asarray(pair_frames, dtype=np.int64).reshape(-1, 2)
     edges = edges[registered[edges[:, 0]] & registered[edges[:, 1]]]
-    result = joint_adjust(kept.world_from_cam, intrinsics, train, pixels, depths, _dense_frames(frames, config.joint),
-                          edges, timestamps, depth_ts, fixed=fixed, config=config.joint)
+    joint = dataclasses.replace(config.joint, bundle=config.bundle)  # the same windows, noise and loss as the bundle
+    result = joint_adjust(kept.world_from_cam, intrinsics, train, pixels, depths, _dense_frames(frames, joint),
+                          edges, timestamps, depth_ts, fixed=fixed, config=joint)
     calib = result.calibration
     refined = result.world_from_cam
     if not np.isfinite(refined[registered]).all():
