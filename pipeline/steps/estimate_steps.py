@@ -26,7 +26,7 @@ from stages.features import extract_sequence
 from stages.match import match_sequence
 from stages.refine.consistency import depth_agreement
 from stages.refine.pass_choice import choose_pass
-from stages.refine.refine import refine_sequence
+from stages.refine.refine import RefineOutcome, refine_sequence
 from stages.sync import synchronize_sequence
 
 from ..context import RunContext, manifest_fingerprint
@@ -297,7 +297,7 @@ class RefineStep(EstimatorStep):
         return label if all(p.exists() for p in paths) else None
 
 
-def calibration_columns(outcome) -> dict[str, Any]:  # noqa: ANN001 - stages.refine.refine.RefineOutcome
+def calibration_columns(outcome: RefineOutcome) -> dict[str, Any]:
     """The quality manifest's self-calibration block: the joint refinement's estimate (null when it did not
     run) and why the kept refinement won."""
     calib = outcome.calibration

@@ -64,6 +64,8 @@ import scipy.linalg
 from scipy.sparse import csr_matrix
 from scipy.spatial.transform import Rotation
 
+from stages.common.progress import track as progress_bar
+
 from .bundle import (
     MIN_POINT_DEPTH_M,
     BundleConfig,
@@ -766,9 +768,8 @@ def joint_adjust(
         e = min(s + b.window, n)
         for f in [f for f in cache if f < s]:
             del cache[f]  # frames before the window are done: memory stays bounded by the window
-        for f in range(s, e):
-            if f not in cache:
-                cache[f] = dense_frames(f)
+        for f in progress_bar([f for f in range(s, e) if f not in cache], "joint refinement: depth maps"):
+            cache[f] = dense_frames(f)
         held = done[s:e] | fixed_mask[s:e]
         if not held.any():
             held[0] = True
