@@ -58,7 +58,7 @@ class RefineConfig:
     joint_enabled: bool = True
     joint: JointConfig = field(default_factory=JointConfig)
     joint_pixel_tolerance: float = 0.05
-    joint_min_gain: float = 0.02
+    joint_min_gain: float = 0.05  # fast_motion: a 3% drop came with +18% ATE; TUM: 19% with -5% (docs/refinement.md)
     joint_min_t: float = 2.0
 
     def __post_init__(self) -> None:

@@ -163,9 +163,11 @@ def test_choice_keeps_the_better_candidate_and_says_why() -> None:
     assert not keep
     keep, why = choose_joint(1.0, 1.3, kept * 0.5, kept, config)  # depth better but the depth-free check worse
     assert not keep and "depth-free" in why
-    noisy = kept * (1.0 + 0.3 * rng.normal(size=40))  # a mean drop not consistent over the pairs
-    keep, _ = choose_joint(1.0, 1.0, noisy * 0.97, kept, config)
+    keep, _ = choose_joint(1.0, 1.0, kept * 0.97, kept, config)  # consistent, but below joint_min_gain
     assert not keep
+    noisy = kept * 0.9 + 0.02 * np.tile([1.0, -1.0], 20)  # a 10% mean drop not consistent over the pairs
+    keep, why = choose_joint(1.0, 1.0, noisy, kept, config)
+    assert not keep and "(t " in why
 
 
 def test_quality_files_without_the_calibration_columns_still_read(tmp_path) -> None:
