@@ -166,6 +166,13 @@ QUALITY = pa.schema(
         pa.field("runtime_s", pa.float64()),
         pa.field("likely_failed", pa.bool_(), nullable=False),
         pa.field("reason", pa.string()),  # why it is likely failed; null otherwise
+        # Keypoint fine-tuning (pass >= 1, rootsift): the sequence's held-aside frame pairs, never trained on,
+        # registered with plain RootSIFT and with the adapted descriptors (median inliers / inlier residual).
+        pa.field("adapt_holdout_pairs", pa.int32()),
+        pa.field("adapt_inliers_rootsift", pa.float64()),
+        pa.field("adapt_inliers_adapted", pa.float64()),
+        pa.field("adapt_residual_rootsift_m", pa.float64()),
+        pa.field("adapt_residual_adapted_m", pa.float64()),
     ]
 )
 
@@ -197,7 +204,10 @@ CHECKPOINTS = pa.schema(
 #: Nullable columns added to a kind within the current schema version: files written before read them as
 #: null instead of being refused (a full version bump would make every run directory re-ingest).
 ADDED_COLUMNS: dict[str, frozenset[str]] = {
-    "quality": frozenset({"depth_agreement", "poses_from_pass", "depth_residual", "depth_residual_rejected"})}
+    "quality": frozenset({"depth_agreement", "poses_from_pass", "depth_residual", "depth_residual_rejected",
+                         # keypoint fine-tuning's held-aside check
+                         "adapt_holdout_pairs", "adapt_inliers_rootsift", "adapt_inliers_adapted",
+                         "adapt_residual_rootsift_m", "adapt_residual_adapted_m"})}
 
 #: Every manifest kind by name. Later stages register theirs with :func:`register_schema`.
 SCHEMAS: dict[str, pa.Schema] = {

@@ -34,7 +34,7 @@ from .state import StateStore
 from .status import status_table
 from .steps import EvaluateStep, ExportStep, IngestStep
 from .steps.baseline_step import BaselineStep
-from .steps.finetune_step import FinetuneStep, pass_context
+from .steps.finetune_step import finetune_step, pass_context
 from .train_cli import register as register_train
 from .steps.estimate_steps import ESTIMATOR_STAGES, estimate_label, estimator_steps
 from .steps.sources import GT, pose_labels, resolve_source
@@ -434,7 +434,7 @@ def annotate(
     backend: BackendOpt = None, checkpoint: CheckpointOpt = None, settings: SetOpt = None,
     method: Annotated[Method, typer.Option("--method", help="syncpose (the estimator stages) or a baseline: colmap, glomap, open3d, orbslam3 (needs pip install syncpose[orbslam3]).")] = Method.syncpose,
     orb_vocabulary: Annotated[Optional[Path], typer.Option("--orb-vocabulary", help="ORBvoc.txt for --method orbslam3 (default: one built from the dataset's own frames).")] = None,
-    no_finetune: Annotated[bool, typer.Option("--no-finetune", help="With --backend syncmatch: skip fine-tuning and pass 1.")] = False,
+    no_finetune: Annotated[bool, typer.Option("--no-finetune", help="Skip fine-tuning (the keypoint descriptor, or the backbone with --backend syncmatch) and pass 1.")] = False,
     force: ForceOpt = False, dry_run: DryRunOpt = False, seed: SeedOpt = 0, base_url: BaseUrlOpt = None,
     verify_images: VerifyOpt = None, verbose: VerboseOpt = False, executor: ExecutorOpt = ExecutorKind.local,
     jobs: JobsOpt = 1, ray_address: RayAddressOpt = None, retries: RetriesOpt = 3,
@@ -463,16 +463,19 @@ def annotate(
         reports.extend(_estimate(ctx, chosen, force, dry_run, executor=units_on))
         backend_name = config.estimate.features.backend
         run_labels = [estimate_label(backend_name, 0)]
-        if backend_name == Backend.syncmatch.value and not no_finetune:
-            # Pass 0 -> fine-tune the features on this dataset's own videos (no labels) -> pass 1.
+        learned = backend_name == Backend.syncmatch.value
+        if not no_finetune and (learned or config.estimate.keypoint_finetune.enabled):
+            # Pass 0 -> fine-tune the features (learned: the backbone; rootsift: the keypoint descriptor) on
+            # this dataset's own videos (no labels) -> pass 1.
             if "finetune" in chosen:
-                reports.append(_guard(run_stage, FinetuneStep(ctx, 0), ctx.layout, force=force, dry_run=dry_run))
+                reports.append(_guard(run_stage, finetune_step(ctx, 0), ctx.layout, force=force, dry_run=dry_run))
             try:
                 ctx1 = pass_context(ctx, 1)
             except InputError as exc:
                 log.error("Skipping pass 1: %s", exc)
                 ctx1 = None
-            if ctx1 is not None and (dry_run or Path(str(ctx1.config.estimate.features.checkpoint)).is_file()):
+            tuned = None if ctx1 is None else ctx1.config.estimate.features.checkpoint
+            if ctx1 is not None and ((dry_run and (learned or tuned is not None)) or Path(str(tuned)).is_file()):
                 reports.extend(_estimate(ctx1, chosen, force, dry_run, pass_=1, executor=units_on))
                 run_labels.append(estimate_label(backend_name, 1))
         label = run_labels[-1]

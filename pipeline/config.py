@@ -25,7 +25,7 @@ from stages.refine.pass_choice import PassChoiceConfig
 from stages.refine.quality import QualityConfig
 from stages.refine.refine import RefineConfig
 from stages.sync import SyncStageConfig
-from stages.train import FinetuneConfig
+from stages.train import FinetuneConfig, KeypointFinetuneConfig
 
 from .fingerprint import to_plain
 from .layout import RunLayout
@@ -83,6 +83,7 @@ class EstimateConfig:
     quality: QualityConfig = field(default_factory=QualityConfig)
     pass_choice: PassChoiceConfig = field(default_factory=PassChoiceConfig)
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    keypoint_finetune: KeypointFinetuneConfig = field(default_factory=KeypointFinetuneConfig)  # rootsift backend
 
 
 @dataclass

@@ -36,9 +36,9 @@ def _step_for(ctx: RunContext, record: UnitRecord) -> Stage:
 
         return BaselineStep(ctx, params["method"], BaselineConfig.from_dict(params["config"]))
     if record.stage == "finetune":
-        from .steps.finetune_step import FinetuneStep
+        from .steps.finetune_step import finetune_step
 
-        return FinetuneStep(ctx, int(params.get("pass", 0)))
+        return finetune_step(ctx, int(params.get("pass", 0)))
     if record.stage in ESTIMATOR_STAGES:
         pass_ = int(params.get("pass", 0))
         if pass_ > 0:

@@ -106,9 +106,16 @@ class FeaturesStep(EstimatorStep):
         device = self.conf.features.device
         return Resources(gpu="required" if device.startswith("cuda") else "auto" if device == "auto" else "none")
 
+    @property
+    def adapts(self) -> bool:
+        """A later pass on the keypoint path with a fine-tuned descriptor: adapt the earlier pass's store."""
+        return self.conf.features.backend == "rootsift" and self.pass_ >= 1 and self.conf.features.checkpoint is not None
+
     def unit(self, sequence: str) -> Unit:
         layout = self.ctx.layout
         inputs = {"frames": manifest_fingerprint(layout.frames(sequence))}
+        if self.adapts:
+            return self._adapted_unit(sequence, inputs)
         if self.conf.features.backend == "syncmatch":  # new weights in the same file must redo the features
             from stages.features.learned import resolve_checkpoint
 
@@ -123,6 +130,29 @@ class FeaturesStep(EstimatorStep):
             path = write_manifest("features", rows, layout.features(self.label, sequence), self.meta(fp, start))
             kept = [r["num_keypoints"] for r in rows]
             return UnitResult([store_dir, path], f"{len(rows)} frames, median {int(np.median(kept))} keypoints")
+
+        return self.make_unit(sequence, inputs, work)
+
+    def _adapted_unit(self, sequence: str, inputs: dict[str, str]) -> Unit:
+        """The earlier pass's keypoints with descriptors recomputed by the fine-tuned model."""
+        from stages.features.adapt import adapt_sequence
+        from stages.train.keypoint_descriptor import describe, load_descriptor_checkpoint
+
+        layout = self.ctx.layout
+        source = estimate_label(self.conf.features.backend, self.pass_ - 1)
+        checkpoint = Path(str(self.conf.features.checkpoint))
+        inputs = {**inputs, "source_features": manifest_fingerprint(layout.features(source, sequence)),
+                  "descriptor_model": files_fingerprint([checkpoint])}
+
+        def work(fp: str) -> UnitResult:
+            start = time.perf_counter()
+            model, _ = load_descriptor_checkpoint(checkpoint)  # InputError naming the file when broken
+            features = read_manifest(layout.features(source, sequence), "features")
+            store_dir = layout.feature_store(self.label, sequence)
+            rows = adapt_sequence(FeatureStore.from_manifest(features), features.to_pylist(), store_dir,
+                                  lambda d: describe(model, d), self.conf.features)
+            path = write_manifest("features", rows, layout.features(self.label, sequence), self.meta(fp, start))
+            return UnitResult([store_dir, path], f"{len(rows)} frames, descriptors of {source} recomputed by {checkpoint.name}")
 
         return self.make_unit(sequence, inputs, work)
 
@@ -277,6 +307,10 @@ class RefineStep(EstimatorStep):
                     choice_note = (f"; kept pass {quality_row['poses_from_pass']}'s poses (depth residual "
                                    f"{choice.residual_previous:.4f} vs {choice.residual_new:.4f}, t "
                                    f"{choice.t_statistic:+.2f})")  # set whenever pass k - 1 is kept
+            if self.conf.features.backend == "rootsift" and self.pass_ >= 1 and self.conf.features.checkpoint:
+                from stages.train.keypoint_finetune import holdout_quality  # the fine-tuning's held-aside check
+
+                quality_row.update(holdout_quality(self.conf.features.checkpoint, sequence))
             rows = pose_rows(sequence, frames.column("index").to_numpy(), frames.column("timestamp").to_numpy(),
                              world_from_cam, self.conf.features.backend, self.pass_, confidence, kinds)
             quality_path = write_manifest("quality", [quality_row], layout.quality(self.label, sequence), {"fingerprint": fp})

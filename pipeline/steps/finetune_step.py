@@ -27,7 +27,7 @@ from typing import Any
 from manifests import read_manifest, write_manifest
 from stages.common import InputError
 from stages.features.learned import RANDOM_INIT, resolve_checkpoint
-from stages.train import FinetuneConfig, train
+from stages.train import FinetuneConfig, KeypointFinetuneConfig, train
 from stages.train.loop import file_sha256, pick_device
 
 from ..context import RunContext, manifest_fingerprint
@@ -38,6 +38,7 @@ log = logging.getLogger("syncpose.pipeline")
 
 ALL_SEQUENCES = "all"
 LEARNED_BACKEND = "syncmatch"
+KEYPOINT_BACKEND = "rootsift"
 
 
 def finetune_label(ctx: RunContext, pass_: int) -> str:
@@ -154,14 +155,23 @@ class FinetuneStep(Stage):
         return checkpoints_root(self.ctx, self.label) / fp / "checkpoint.pt"
 
 
+def finetune_step(ctx: RunContext, pass_: int = 0) -> Stage:
+    """The finetune stage of the run's backend: the backbone (syncmatch) or the keypoint descriptor (rootsift)."""
+    if ctx.config.estimate.features.backend == KEYPOINT_BACKEND:
+        from .keypoint_finetune_step import KeypointFinetuneStep
+
+        return KeypointFinetuneStep(ctx, pass_)
+    return FinetuneStep(ctx, pass_)
+
+
 def tuned_checkpoint_path(ctx: RunContext, pass_: int) -> Path | None:
-    """The checkpoint ``FinetuneStep(ctx, pass_)`` writes, i.e. the one pass ``pass_ + 1`` should use.
+    """The checkpoint the finetune step after pass ``pass_`` writes, i.e. the one pass ``pass_ + 1`` should use.
 
     Computed from the unit's fingerprint, so it is known before the step runs (dry runs) and changes with
-    the parent checkpoint, the data and the settings. None for a non-learned backend or a run with no
-    ingested sequence.
+    the parent checkpoint, the data and the settings. None when there is nothing to fine-tune (no ingested
+    sequence; on the keypoint path: the stage is off or pass ``pass_`` has no poses yet).
     """
-    return FinetuneStep(ctx, pass_).checkpoint_path()
+    return finetune_step(ctx, pass_).checkpoint_path()  # type: ignore[attr-defined]
 
 
 def pass_context(ctx: RunContext, pass_: int) -> RunContext:

@@ -11,7 +11,9 @@ class FeatureConfig:
 
     backend: ``rootsift`` (OpenCV SIFT, RootSIFT descriptors) or ``syncmatch`` (the library's learned
     dense features from ``checkpoint``: None = the shipped checkpoint ``checkpoints/syncmatch_synth_v1.pt``,
-    ``"random"`` = a seeded random initialisation, else a checkpoint path).
+    ``"random"`` = a seeded random initialisation, else a checkpoint path). With ``rootsift``, ``checkpoint``
+    (set by the pipeline for passes after the finetune stage) is a keypoint-descriptor model applied to the
+    earlier pass's RootSIFT descriptors (stages.features.adapt); None = plain RootSIFT.
     max_keypoints / min_keypoints: a frame keeps at most max lifted keypoints; rootsift lowers its
     contrast threshold (halving from ``contrast_threshold``, at most ``threshold_steps`` times) until
     at least min keypoints are lifted, so texture-poor frames still get a usable number.
