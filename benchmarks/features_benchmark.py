@@ -13,6 +13,15 @@ Backends: ``random`` (syncmatch, seeded random initialisation), ``shipped`` (syn
 checkpoints/syncmatch_synth_v1.pt), ``rootsift``; ``--checkpoint`` adds more. ``--finetune`` also runs the
 pipeline's finetune stage (``FinetuneStep``, default ``FinetuneConfig``: no ground truth read) from the
 shipped checkpoint on each data group's own sequences and adds that checkpoint as ``fine-tuned``.
+
+``--adapted`` runs the other benchmark, the keypoint path's fine-tuning (docs/finetune-keypoints.md): per
+sequence (each synthetic family, and the TUM sample), the pipeline's pass 0 (rootsift), then its finetune
+unit (trained on that sequence's own pass 0, no ground truth), then the sequence's held-aside frame pairs
+(8, 12 and 16 frames apart, never trained on) registered with plain RootSIFT and with the adapted
+descriptors; errors against the ground truth, median inliers, and the fine-tuning's cost as a share of the
+pass-0 estimator time:
+
+    python benchmarks/features_benchmark.py --adapted [--quick] [--families a,b] [--frames N] [--no-tum] [--pass1]
 """
 
 from __future__ import annotations
@@ -29,7 +38,9 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-TUM_SAMPLE = HERE.parent.parent / "shared" / "data" / "tum_fr1_rpy_head"
+TUM_SAMPLE = next((p for p in (HERE.parent.parent / "shared" / "data" / "tum_fr1_rpy_head",
+                   Path("/work/shared/data/tum_fr1_rpy_head")) if (p / "rgb.txt").is_file()),
+                  HERE.parent.parent / "shared" / "data" / "tum_fr1_rpy_head")
 SEED = 70000
 FAMILIES = ("easy", "lighting_change", "depth_holes")
 GAPS = (10, 20, 40)
@@ -117,8 +128,132 @@ def summarise(results: list[dict]) -> dict:
             "success": float(ok.mean()), "accepted": float(np.mean([r["accepted"] for r in results]))}
 
 
+ADAPTED_SEED = 71000
+
+
+def run_adapted(name: str, root: Path, kind: str, run_dir: Path, pass1: bool, settings: list[str]) -> list[dict]:
+    """Pass 0 + the keypoint finetune unit (+ pass 1) on one dataset; -> per-sequence rows (both descriptors)."""
+    import json
+
+    from manifests import column_to_matrices, read_manifest, read_metadata
+    from pipeline.chain import run_chain
+    from pipeline.config import RunConfig, apply_setting
+    from pipeline.context import RunContext
+    from pipeline.runner import run_stage
+    from pipeline.steps import IngestStep
+    from pipeline.steps.estimate_steps import estimator_steps
+    from pipeline.steps.finetune_step import checkpoints_manifest, finetune_step, pass_context
+    from stages.common.registration import register_pairs
+    from stages.train.keypoint_descriptor import load_descriptor_checkpoint
+    from pipeline.steps.keypoint_finetune_step import KeypointFinetuneStep
+    from stages.train.keypoint_finetune import adapted_store, held_aside_pairs
+
+    config = RunConfig(dataset=kind, root=str(root.resolve()), run_dir=str(run_dir))
+    for item in settings:
+        apply_setting(config.estimate, item)
+    ctx = RunContext(config)
+    config.save()
+    run_stage(IngestStep(ctx), ctx.layout)
+    t0 = time.perf_counter()
+    run_chain(estimator_steps(ctx, 0), ctx.layout)
+    pass0_wall = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    report = run_stage(finetune_step(ctx, 0), ctx.layout)
+    finetune_wall = time.perf_counter() - t0
+    if report.failed:
+        raise SystemExit(f"{name}: finetune failed: {report.failed}")
+    meta = read_metadata(checkpoints_manifest(ctx, "rootsift-pass1"))
+    ckpt_row = read_manifest(checkpoints_manifest(ctx, "rootsift-pass1"), "checkpoints").to_pylist()[0]
+    model, _ = load_descriptor_checkpoint(ckpt_row["path"])
+    step = KeypointFinetuneStep(ctx, 0)
+    rows = []
+    for sequence in ctx.ingested_sequences():
+        if not ctx.layout.poses("rootsift-pass0", sequence).exists():
+            continue
+        seq = step._load(sequence)
+        frames = read_manifest(ctx.layout.frames(sequence), "frames")
+        gt, has = column_to_matrices(frames.column("gt_world_from_cam"))
+        pairs = held_aside_pairs(seq, step.conf)
+        pairs = pairs[has[pairs[:, 0]] & has[pairs[:, 1]]] if len(pairs) else pairs
+        registration = config.estimate.match.registration
+        for label, store in (("rootsift", seq.store), ("adapted", adapted_store(seq.store, model))):
+            regs = register_pairs(store, pairs, registration, seed=0) if len(pairs) else []
+            errs = [relative_errors(r.cam_i_from_cam_j, gt[i], gt[j]) for (i, j), r in zip(pairs, regs)]
+            rot = np.array([e[0] for e in errs])
+            trans = np.array([e[1] for e in errs])
+            rows.append({"data": name, "sequence": sequence, "features": label, "pairs": len(pairs),
+                         "rot_median_deg": float(np.median(rot)) if len(rot) else float("nan"),
+                         "trans_median_cm": 100 * float(np.median(trans)) if len(trans) else float("nan"),
+                         "inliers_median": float(np.median([r.num_inliers for r in regs])) if regs else float("nan"),
+                         "success": float(np.mean((rot < ROT_OK) & (trans < TRANS_OK))) if len(rot) else float("nan"),
+                         "accepted": float(np.mean([r.accepted for r in regs])) if regs else float("nan"),
+                         "estimator_s": float(read_metadata(ctx.layout.poses("rootsift-pass0", sequence))["runtime_s"]),
+                         "finetune_s": float(meta.get("runtime_s", "nan")), "train_steps": ckpt_row["steps"],
+                         "train_s": ckpt_row["train_seconds"]})
+    print(f"{name}: pass 0 {pass0_wall:.0f} s, finetune {finetune_wall:.0f} s "
+          f"({100 * finetune_wall / max(pass0_wall, 1e-9):.0f}% of pass 0; {ckpt_row['steps']} steps)", flush=True)
+    if pass1:
+        ctx1 = pass_context(ctx, 1)
+        run_chain(estimator_steps(ctx1, 1), ctx1.layout)
+        for r in rows:
+            q = read_manifest(ctx.layout.quality("rootsift-pass1", r["sequence"]), "quality").to_pylist()[0]
+            r["pass1_kept"] = q["poses_from_pass"]
+        print(f"{name}: pass 1 done; poses kept from pass {json.dumps([r.get('pass1_kept') for r in rows[::2]])}")
+    return rows
+
+
+def adapted_main(args: argparse.Namespace) -> None:
+    import torch
+
+    from stages.synth import FAMILIES as ALL_FAMILIES
+    from stages.synth import family_config, write_sequence
+
+    torch.set_num_threads(args.threads)
+    frames_n = args.frames or (24 if args.quick else 90)
+    size = (160, 120) if args.quick else (320, 240)
+    families = args.families.split(",") if args.families else (
+        ["easy", "fast_motion"] if args.quick else [f for f in ALL_FAMILIES if f != "long_loop"])
+    work = args.data / "adapted"
+    settings = list(args.set or [])
+    rows = []
+    start = time.perf_counter()
+    for k, family in enumerate(families):
+        root = work / "data" / family
+        write_sequence(root / family, family_config(family, num_frames=frames_n, width=size[0], height=size[1]),
+                       ADAPTED_SEED + k)
+        rows += run_adapted(family, root, "folder", work / "runs" / family, args.pass1, settings)
+    if not args.no_tum:
+        if (TUM_SAMPLE / "rgb.txt").is_file():
+            rows += run_adapted("tum fr1/rpy", TUM_SAMPLE.parent, "tum", work / "runs" / "tum", args.pass1, settings)
+        else:
+            print(f"note: {TUM_SAMPLE} not found; TUM rows left out")
+    header = ("| data | held-aside pairs | features | rotation median (deg) | translation median (cm) | median inliers | "
+              "success (< 5 deg, < 10 cm) | accepted | fine-tuning / estimator time |")
+    lines = [header, "|" + " --- |" * 9]
+    for r in rows:
+        cost = f"{r['finetune_s']:.1f} s / {r['estimator_s']:.1f} s = {100 * r['finetune_s'] / r['estimator_s']:.0f}%"
+        lines.append(f"| {r['data']} | {r['pairs']} | {r['features']} | {r['rot_median_deg']:.3f} | {r['trans_median_cm']:.2f} | "
+                     f"{r['inliers_median']:.0f} | {100 * r['success']:.0f}% | {100 * r['accepted']:.0f}% | "
+                     f"{cost if r['features'] == 'adapted' else ''} |")
+    table = "\n".join(lines)
+    print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "features_adapted.md").write_text(table + "\n")
+    with open(args.out / "features_adapted.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=sorted({k for r in rows for k in r}))
+        writer.writeheader()
+        writer.writerows(rows)
+    print(f"wrote {args.out / 'features_adapted.md'} and .csv ({time.perf_counter() - start:.0f} s)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--adapted", action="store_true", help="the keypoint fine-tuning benchmark (see above)")
+    parser.add_argument("--families", default=None, help="--adapted: comma-separated synthetic families")
+    parser.add_argument("--frames", type=int, default=None, help="--adapted: frames per synthetic sequence")
+    parser.add_argument("--no-tum", action="store_true", help="--adapted: leave the TUM sample out")
+    parser.add_argument("--pass1", action="store_true", help="--adapted: also run pass 1 and report the pass choice")
+    parser.add_argument("--set", action="append", help="--adapted: estimate setting KEY=VALUE (as syncpose --set)")
     parser.add_argument("--quick", action="store_true", help="fewer frames and pairs (a smoke run)")
     parser.add_argument("--data", type=Path, default=HERE.parent / "data" / "features_benchmark")
     parser.add_argument("--out", type=Path, default=HERE / "results")
@@ -128,6 +263,9 @@ def main() -> None:
     parser.add_argument("--finetune", action="store_true", help="add the finetune stage's checkpoint per data group")
     parser.add_argument("--finetune-steps", type=int, default=None, help="override FinetuneConfig.steps")
     args = parser.parse_args()
+    if args.adapted:
+        adapted_main(args)
+        return
     import torch
 
     from stages.features.learned import SHIPPED_CHECKPOINT

@@ -130,10 +130,12 @@ class KeypointFinetuneStep(Stage):
             loss = "n/a" if result.final_loss is None else f"{result.final_loss:.4f}"
             held = ("n/a" if result.heldout_loss is None or result.heldout_loss_before is None
                     else f"{result.heldout_loss_before:.3f} -> {result.heldout_loss:.3f}")
+            chosen = ("" if result.best_step is None else f", validation matches {result.score_rootsift} (RootSIFT) -> "
+                      f"{result.score_best} (kept the model of step {result.best_step})")
             return UnitResult([out_dir, path],
                               f"{result.steps} steps on {outcome.positives} positives from {outcome.frame_pairs} frame "
                               f"pairs of {len(sequences)} sequences (resumed at {result.resumed_from}), final loss "
-                              f"{loss}, held-aside loss {held}; {seconds:.1f} s = {share} of the estimator's "
+                              f"{loss}, held-aside loss {held}{chosen}; {seconds:.1f} s = {share} of the estimator's "
                               f"{estimator_s:.1f} s")
 
         return Unit(self.name, ALL_SEQUENCES, fp, work, qualifier=self.label, params=self.params)

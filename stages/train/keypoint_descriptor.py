@@ -51,7 +51,10 @@ class KeypointFinetuneConfig:
     pairs with fewer than ``min_positives`` are dropped, at most ``max_positives_per_pair`` kept.
     Training: ``steps`` AdamW steps of ``batch`` positives from ``pairs_per_batch`` frame pairs, triplet
     ``margin``; bounded by ``budget_s`` seconds, or when None by ``budget_share`` of the pass-0 estimator's
-    run time on the dataset (at least ``min_budget_s``). Held aside: every ``holdout_every``-th frame;
+    run time on the dataset (at least ``min_budget_s``). Model selection: every ``validation_every``-th
+    training frame pair is kept for validation; every ``eval_every`` steps the model is scored by its
+    correct ratio-test (``ratio``) mutual matches there, and the best one (the untrained one included:
+    RootSIFT wins ties) is the checkpoint. Held aside: every ``holdout_every``-th frame;
     up to ``holdout_pairs`` pairs of them ``holdout_gaps`` apart are registered with and without the model.
     """
 
@@ -71,6 +74,9 @@ class KeypointFinetuneConfig:
     margin: float = 1.0
     negative_radius_m: float = 0.05
     checkpoint_every: int = 100
+    validation_every: int = 6
+    eval_every: int = 50
+    ratio: float = 0.85
     budget_s: float | None = None
     budget_share: float = 0.1
     min_budget_s: float = 5.0
@@ -91,8 +97,7 @@ class KeypointFinetuneConfig:
 
     def identity(self) -> dict[str, Any]:
         """What a resumed run must share with the run it continues (not the budget or the bookkeeping)."""
-        skip = {"enabled", "checkpoint_every", "budget_s", "budget_share", "min_budget_s", "threads",
-                "holdout_pairs"}
+        skip = {"enabled", "checkpoint_every", "budget_s", "budget_share", "min_budget_s", "threads", "holdout_pairs"}
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items() if k not in skip}
 
 
@@ -221,6 +226,28 @@ def evaluation_loss(model: ResidualDescriptor, descriptors: np.ndarray, positive
     return float(np.mean(losses)) if losses else None
 
 
+@torch.no_grad()
+def matching_score(model: ResidualDescriptor, descriptors: np.ndarray, validation: Positives, ratio: float) -> int:
+    """Correct matches of the ratio test (cosine distance, ``ratio``) with mutual check over the frame pairs
+    of ``validation`` (which needs ``ranges``): a match is correct when it is one of the geometric positives."""
+    model.eval()
+    k = len(descriptors)
+    truth = np.unique(validation.rows_a * k + validation.rows_b)
+    total = 0
+    for a0, a1, b0, b1 in np.asarray(validation.ranges):
+        if a1 - a0 < 1 or b1 - b0 < 2:
+            continue
+        a = model(torch.from_numpy(np.asarray(descriptors[a0:a1], dtype=np.float32)))
+        b = model(torch.from_numpy(np.asarray(descriptors[b0:b1], dtype=np.float32)))
+        dist = 1.0 - a @ b.T
+        d2, nn = dist.topk(2, dim=1, largest=False)
+        back = dist.argmin(dim=0)
+        ok = (d2[:, 0] < ratio * d2[:, 1]) & (back[nn[:, 0]] == torch.arange(len(a)))
+        keys = (a0 + np.flatnonzero(ok.numpy())) * k + (b0 + nn[:, 0].numpy()[ok.numpy()])
+        total += int(np.isin(keys, truth).sum())
+    return total
+
+
 @dataclass
 class DescriptorTrainResult:
     checkpoint: Path
@@ -232,14 +259,18 @@ class DescriptorTrainResult:
     train_seconds: float
     stopped_by_budget: bool
     history: list[float] = field(default_factory=list)
+    best_step: int | None = None  # the step of the kept model (None: no validation, the last one)
+    score_rootsift: int | None = None  # correct validation matches of the untrained model
+    score_best: int | None = None  # ... of the kept one
 
 
 def train_descriptor(descriptors: np.ndarray, positives: Positives, out_dir: Path, config: KeypointFinetuneConfig,
                      seed: int, budget_s: float, heldout: Positives | None = None, run_fingerprint: str = "",
-                     meta: dict[str, Any] | None = None) -> DescriptorTrainResult:
+                     meta: dict[str, Any] | None = None, validation: Positives | None = None) -> DescriptorTrainResult:
     """Train the residual descriptor on ``positives`` (rows of ``descriptors`` [K x D]); writes
     ``out_dir/checkpoint.pt`` (the model) and resumes from ``out_dir/state.pt`` when it belongs to this run
-    (same ``run_fingerprint``); a state of another run, or an unreadable one, is logged and started over."""
+    (same ``run_fingerprint``); a state of another run, or an unreadable one, is logged and started over.
+    With ``validation`` positives (with ``ranges``), the best-scoring model (:func:`matching_score`) is kept."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     state_path, ckpt_path = out_dir / "state.pt", out_dir / "checkpoint.pt"
@@ -247,19 +278,22 @@ def train_descriptor(descriptors: np.ndarray, positives: Positives, out_dir: Pat
     if config.threads is not None:
         torch.set_num_threads(config.threads)
     try:
-        return _train(descriptors, positives, out_dir, config, seed, budget_s, heldout, run_fingerprint, meta)
+        return _train(descriptors, positives, out_dir, config, seed, budget_s, heldout, run_fingerprint, meta,
+                      validation if validation is not None and len(validation) and validation.ranges is not None else None)
     finally:
         torch.set_num_threads(threads_before)
 
 
 def _train(descriptors: np.ndarray, positives: Positives, out_dir: Path, config: KeypointFinetuneConfig, seed: int,
-           budget_s: float, heldout: Positives | None, run_fingerprint: str, meta: dict[str, Any] | None
-           ) -> DescriptorTrainResult:
+           budget_s: float, heldout: Positives | None, run_fingerprint: str, meta: dict[str, Any] | None,
+           validation: Positives | None) -> DescriptorTrainResult:
     state_path, ckpt_path = out_dir / "state.pt", out_dir / "checkpoint.pt"
     model = seeded_model(seed, descriptors.shape[1], config.hidden)
     heldout_before = evaluation_loss(model, descriptors, heldout, config) if heldout is not None else None
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     step, elapsed, history = 0, 0.0, []
+    score_rootsift = matching_score(model, descriptors, validation, config.ratio) if validation is not None else None
+    best = {"step": 0, "score": score_rootsift, "model": {k: v.clone() for k, v in model.state_dict().items()}}
     if state_path.exists():
         try:
             state = load_state(state_path)
@@ -269,6 +303,7 @@ def _train(descriptors: np.ndarray, positives: Positives, out_dir: Path, config:
                 model.load_state_dict(state["model"])
                 optimizer.load_state_dict(state["optimizer"])
                 step, elapsed, history = int(state["step"]), float(state["elapsed_s"]), list(state["history"])
+                best = {"step": int(state["best_step"]), "score": state["best_score"], "model": state["best_model"]}
         except (TrainStateError, KeyError, RuntimeError, ValueError) as exc:
             log.warning("cannot resume from %s (%s); starting over", state_path, exc)
     resumed_from = step
@@ -277,7 +312,16 @@ def _train(descriptors: np.ndarray, positives: Positives, out_dir: Path, config:
     def save() -> None:
         save_state(state_path, {"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                                 "scheduler": {}, "rng": torch.zeros(0), "history": history, "elapsed_s": elapsed,
-                                "run_fingerprint": run_fingerprint})
+                                "run_fingerprint": run_fingerprint, "best_step": best["step"],
+                                "best_score": best["score"], "best_model": best["model"]})
+
+    def validate() -> None:
+        if validation is None:
+            return
+        score = matching_score(model, descriptors, validation, config.ratio)
+        if score > best["score"]:
+            best.update(step=step, score=score, model={k: v.clone() for k, v in model.state_dict().items()})
+        model.train()
 
     stopped = False
     if len(positives) >= 2:
@@ -299,16 +343,27 @@ def _train(descriptors: np.ndarray, positives: Positives, out_dir: Path, config:
             elapsed += time.perf_counter() - start
             if fault and step == fault:
                 os.kill(os.getpid(), signal.SIGKILL)
+            if step % config.eval_every == 0:
+                validate()
             if step % config.checkpoint_every == 0:
                 save()
         if stopped:
             log.info("descriptor training stopped by its budget of %.1f s at step %d of %d", budget_s, step,
                      config.steps)
+        if step % config.eval_every:
+            validate()  # the last model, when it was not scored at its step
     else:
         log.warning("fewer than two geometric positives: the descriptor stays RootSIFT")
     save()
+    if validation is not None:
+        model.load_state_dict(best["model"])
+        log.info("validation: %d correct matches with RootSIFT, %d with the model of step %d (kept)",
+                 score_rootsift, best["score"], best["step"])
     heldout_after = evaluation_loss(model, descriptors, heldout, config) if heldout is not None else None
-    save_descriptor_checkpoint(ckpt_path, model, {**(meta or {}), "steps": step, "seed": seed})
+    save_descriptor_checkpoint(ckpt_path, model, {**(meta or {}), "steps": step, "seed": seed,
+                                                  "best_step": best["step"] if validation is not None else step})
     tail = history[-10:]
     return DescriptorTrainResult(ckpt_path, step, resumed_from, float(np.mean(tail)) if tail else None, heldout_before,
-                                 heldout_after, elapsed, stopped, history)
+                                 heldout_after, elapsed, stopped, history,
+                                 best["step"] if validation is not None else None, score_rootsift,
+                                 best["score"] if validation is not None else None)

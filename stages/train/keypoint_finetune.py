@@ -115,10 +115,16 @@ def finetune_keypoints(sequences: list[SequenceInput], out_dir: Path, config: Ke
         descriptors.append(np.asarray(seq.store.descriptors))
         base += len(seq.store.descriptors)
     stacked = np.concatenate(descriptors) if descriptors else np.zeros((0, 128), np.float16)
-    positives = Positives.concat(train_parts, offsets)
+    everything = Positives.concat(train_parts, offsets)
+    # Every validation_every-th training frame pair chooses among the models (never the held-aside pairs).
+    is_val = (np.arange(len(everything.frame_pairs)) % max(config.validation_every, 1)) == max(config.validation_every, 1) - 1
+    if config.validation_every < 2 or is_val.sum() == 0:
+        is_val[:] = False
+    positives, validation = everything.select_pairs(~is_val), everything.select_pairs(is_val)
     heldout = Positives.concat(held_parts, offsets)
     result = train_descriptor(stacked, positives, out_dir, config, seed, budget_s, heldout=heldout,
-                              run_fingerprint=run_fingerprint, meta=meta)
+                              run_fingerprint=run_fingerprint, meta=meta,
+                              validation=validation if len(validation) else None)
     model, _ = load_descriptor_checkpoint(result.checkpoint)  # what pass 1 will load, not the in-memory copy
     rows = []
     for seq, held in zip(sequences, held_parts):

@@ -27,7 +27,8 @@ class Positives:
 
     rows_a / rows_b: [M] int64 store rows of frame i / frame j; pair: [M] int32 index into ``frame_pairs``
     [P x 2]; world: [M x 3] float32 world point of the keypoint of frame i (to keep spatial neighbours
-    out of the negatives).
+    out of the negatives); ranges: [P x 4] int64 (first row, end row) of frame i then of frame j (all
+    their keypoints, for scoring matching).
     """
 
     rows_a: np.ndarray
@@ -35,6 +36,7 @@ class Positives:
     pair: np.ndarray
     world: np.ndarray
     frame_pairs: np.ndarray
+    ranges: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.rows_a)
@@ -42,7 +44,7 @@ class Positives:
     @classmethod
     def empty(cls) -> Positives:
         return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 3), np.float32),
-                   np.zeros((0, 2), np.int64))
+                   np.zeros((0, 2), np.int64), np.zeros((0, 4), np.int64))
 
     @classmethod
     def concat(cls, parts: list[Positives], row_offsets: list[int]) -> Positives:
@@ -55,7 +57,17 @@ class Positives:
                    np.concatenate([p.rows_b + o for p, o in parts_off]),
                    np.concatenate([p.pair + b for (p, _), b in zip(parts_off, pair_base)]).astype(np.int32),
                    np.concatenate([p.world for p, _ in parts_off]),
-                   np.concatenate([p.frame_pairs for p, _ in parts_off]))
+                   np.concatenate([p.frame_pairs for p, _ in parts_off]),
+                   np.concatenate([p.ranges + o for p, o in parts_off]) if all(p.ranges is not None for p, _ in parts_off)
+                   else None)
+
+    def select_pairs(self, keep: np.ndarray) -> Positives:
+        """The positives of the frame pairs where ``keep`` [P] is set, pairs renumbered."""
+        keep = np.asarray(keep, dtype=bool)
+        new_id = np.cumsum(keep) - 1
+        rows = keep[self.pair]
+        return Positives(self.rows_a[rows], self.rows_b[rows], new_id[self.pair[rows]].astype(np.int32),
+                         self.world[rows], self.frame_pairs[keep], None if self.ranges is None else self.ranges[keep])
 
 
 def held_aside_frames(num_frames: int, every: int) -> np.ndarray:
@@ -144,7 +156,7 @@ def geometric_positives(store: FeatureStore, world_from_cam: np.ndarray, intrins
     be trusted); at most ``max_per_pair`` are kept per pair (a seeded sample).
     """
     rng = np.random.default_rng(seed)
-    rows_a, rows_b, pair_ids, world, kept = [], [], [], [], []
+    rows_a, rows_b, pair_ids, world, kept, ranges = [], [], [], [], [], []
     for i, j in np.asarray(frame_pairs, dtype=np.int64).reshape(-1, 2):
         kp_i, pts_i, pts_j = store.frame_keypoints(i), store.frame_points(i), store.frame_points(j)
         rel = np.linalg.inv(world_from_cam[i]) @ world_from_cam[j]
@@ -155,6 +167,8 @@ def geometric_positives(store: FeatureStore, world_from_cam: np.ndarray, intrins
             corr = corr[np.sort(rng.choice(len(corr), size=max_per_pair, replace=False))]
         k = len(kept)
         kept.append((i, j))
+        oi, oj = int(store.offsets[i]), int(store.offsets[j])
+        ranges.append((oi, oi + int(store.counts[i]), oj, oj + int(store.counts[j])))
         rows_a.append(int(store.offsets[i]) + corr[:, 0])
         rows_b.append(int(store.offsets[j]) + corr[:, 1])
         pair_ids.append(np.full(len(corr), k, np.int32))
@@ -163,4 +177,4 @@ def geometric_positives(store: FeatureStore, world_from_cam: np.ndarray, intrins
     if not kept:
         return Positives.empty()
     return Positives(np.concatenate(rows_a), np.concatenate(rows_b), np.concatenate(pair_ids), np.concatenate(world),
-                     np.array(kept, dtype=np.int64))
+                     np.array(kept, dtype=np.int64), np.array(ranges, dtype=np.int64))

@@ -57,7 +57,8 @@ def cli_subprocess(*args: str | Path, env: dict[str, str] | None = None, timeout
 def manifest_tables(run_dir: Path) -> dict[str, pa.Table]:
     """Every manifest of a run directory by relative path, metadata dropped for comparison."""
     kinds = {"sequences": "sequences", "frames": "frames", "poses": "poses", "evaluations": "evaluations",
-             "features": "features", "pairs": "pairs", "sync": "poses", "quality": "quality"}
+             "features": "features", "pairs": "pairs", "sync": "poses", "quality": "quality",
+             "checkpoints": "checkpoints"}
     tables = {}
     for path in sorted((run_dir / "manifests").rglob("*.parquet")) + sorted((run_dir / "reports").rglob("*.parquet")):
         rel = path.relative_to(run_dir).as_posix()

@@ -16,7 +16,7 @@ from .helpers import cli
 @pytest.mark.slow
 def test_annotate_demo_renders_ingests_and_exports(tmp_path: Path) -> None:
     data, run = tmp_path / "demo", tmp_path / "run"
-    code, out = cli("annotate", "--dataset", "demo", "--root", data, "--run-dir", run)
+    code, out = cli("annotate", "--dataset", "demo", "--root", data, "--run-dir", run, "--no-finetune")
     assert code == 0, out
     poses = read_manifest(run / "reports" / "rootsift-pass0.parquet", "evaluations")
     assert poses["num_estimated"].to_pylist() == poses["num_frames"].to_pylist()  # every frame posed
@@ -29,7 +29,7 @@ def test_annotate_demo_renders_ingests_and_exports(tmp_path: Path) -> None:
     assert cli("evaluate", "--run-dir", run, "--source", "gt")[0] == 0
     report = read_manifest(run / "reports" / "gt.parquet", "evaluations")
     assert all(report["success"].to_pylist()) and max(report["ate_se3_cm"].to_pylist()) < 1e-6
-    code, out = cli("annotate", "--dataset", "demo", "--root", data, "--run-dir", run)
+    code, out = cli("annotate", "--dataset", "demo", "--root", data, "--run-dir", run, "--no-finetune")
     assert code == 0 and "ingest: 0 written, 3 skipped, 0 failed" in out and "refine: 0 written, 3 skipped" in out
-    code, out = cli("annotate", "--dataset", "demo", "--root", data, "--run-dir", run, "--seed", "1")
+    code, out = cli("annotate", "--dataset", "demo", "--root", data, "--run-dir", run, "--seed", "1", "--no-finetune")
     assert code == 2 and "rendered with other settings" in out and "--force" in out

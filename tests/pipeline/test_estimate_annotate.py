@@ -56,7 +56,8 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def annotated(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     run = tmp_path_factory.mktemp("estimate_run") / "run"
-    code, out = cli("annotate", "--dataset", "folder", "--root", dataset, "--run-dir", run, "--formats", "tum,colmap")
+    code, out = cli("annotate", "--dataset", "folder", "--root", dataset, "--run-dir", run, "--formats", "tum,colmap",
+                    "--no-finetune")
     assert code == 0, out
     return run, out
 
@@ -126,7 +127,8 @@ def _comparable(tables: dict[str, pa.Table]) -> dict[str, pa.Table]:
 
 
 def _annotate_args(dataset: Path, run: Path) -> tuple:
-    return ("annotate", "--dataset", "folder", "--root", dataset, "--run-dir", run, "--formats", "tum,colmap")
+    return ("annotate", "--dataset", "folder", "--root", dataset, "--run-dir", run, "--formats", "tum,colmap",
+            "--no-finetune")
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,8 @@ def test_annotate_eth3d_downloads_then_ingests_and_resumes(tmp_path: Path) -> No
         publish_sequence(state, write_eth3d_sequence(source, name, num_frames=4), name)
     state.files["/dataset_list_training.txt"] = b"plant_1\ntable_3\nmissing_9\n"
     with serve(state) as url:
-        code, out = cli("annotate", "--dataset", "eth3d", "--root", data, "--run-dir", run, "--base-url", url)
+        code, out = cli("annotate", "--dataset", "eth3d", "--root", data, "--run-dir", run, "--base-url", url,
+                        "--no-finetune")
     assert code == 1, out  # missing_9 is listed but has no archives: it fails, the others are ingested
     rows = {r["name"]: r for r in read_manifest(run / "manifests" / "sequences.parquet", "sequences").to_pylist()}
     assert rows["plant_1"]["status"] == rows["table_3"]["status"] == "ok"

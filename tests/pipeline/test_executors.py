@@ -43,7 +43,7 @@ def _exports(run: Path) -> dict[str, bytes]:
 
 def _annotate(root: Path, run: Path, *extra: str, env: dict[str, str] | None = None):  # noqa: ANN202
     return cli_subprocess("annotate", "--dataset", "folder", "--root", root, "--run-dir", run, "--formats", "tum,colmap",
-                          *extra, env={**THREADS, **(env or {})}, timeout=300)
+                          "--no-finetune", *extra, env={**THREADS, **(env or {})}, timeout=300)
 
 
 def _assert_same(run: Path, reference: tuple[dict[str, pa.Table], dict[str, bytes]]) -> None:

@@ -33,7 +33,7 @@ STARTED = re.compile(r"syncpose \S+ annotate: ")  # the first line a command log
 
 def _command(data: Path, run: Path) -> list[str]:
     return [sys.executable, "-m", "pipeline.cli", "annotate", "--dataset", "folder", "--root", str(data),
-            "--run-dir", str(run)]
+            "--run-dir", str(run), "--no-finetune"]  # fine-tuning stops on a time budget
 
 
 def _wait_until_started(proc: subprocess.Popen, log: Path, timeout: float = 120) -> bool:
