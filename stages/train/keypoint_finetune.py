@@ -76,9 +76,49 @@ class FinetuneOutcome:
     frame_pairs: int
 
 
+class RowStack:
+    """Several sequences' descriptor arrays ([K_s x D] memory maps) addressed as one [sum K_s x D] array,
+    without copying them: fancy row indexing gathers (as float32), a slice must lie inside one array."""
+
+    def __init__(self, arrays: list[np.ndarray]) -> None:
+        self.arrays = arrays
+        self.starts = np.cumsum([0] + [len(a) for a in arrays]).astype(np.int64)
+        self.shape = (int(self.starts[-1]), int(arrays[0].shape[1]) if arrays else 128)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, key: slice | np.ndarray) -> np.ndarray:
+        if isinstance(key, slice):
+            k = int(np.searchsorted(self.starts, key.start, side="right") - 1)
+            return np.asarray(self.arrays[k][key.start - self.starts[k]: key.stop - self.starts[k]])
+        rows = np.asarray(key, dtype=np.int64)
+        out = np.empty((len(rows), self.shape[1]), dtype=np.float32)
+        which = np.searchsorted(self.starts, rows, side="right") - 1
+        for k in np.unique(which):
+            pick = which == k
+            out[pick] = self.arrays[k][rows[pick] - self.starts[k]]
+        return out
+
+
+class _AdaptedRows:
+    """A store's descriptors seen through the model, computed for the rows asked for (a slice)."""
+
+    def __init__(self, base: np.ndarray, model: ResidualDescriptor) -> None:
+        self.base, self.model = base, model
+        self.shape = (len(base), model.dim)
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, key: slice) -> np.ndarray:
+        return describe(self.model, np.asarray(self.base[key])).astype(np.float16)
+
+
 def adapted_store(store: FeatureStore, model: ResidualDescriptor) -> FeatureStore:
-    """The same store in memory with the model's descriptors (float16, as the features stage stores them)."""
-    return dataclasses.replace(store, descriptors=describe(model, store.descriptors).astype(np.float16))
+    """The same store with the model's descriptors (float16, as the features stage stores them), computed
+    frame by frame when registration reads them: nothing of the size of the store is held in memory."""
+    return dataclasses.replace(store, descriptors=_AdaptedRows(store.descriptors, model))  # type: ignore[arg-type]
 
 
 def _summary(regs: list[PairRegistration]) -> tuple[float | None, float | None, int]:
@@ -112,9 +152,9 @@ def finetune_keypoints(sequences: list[SequenceInput], out_dir: Path, config: Ke
         train_parts.append(pos)
         held_parts.append(held)
         offsets.append(base)
-        descriptors.append(np.asarray(seq.store.descriptors))
+        descriptors.append(seq.store.descriptors)
         base += len(seq.store.descriptors)
-    stacked = np.concatenate(descriptors) if descriptors else np.zeros((0, 128), np.float16)
+    stacked = RowStack(descriptors)
     everything = Positives.concat(train_parts, offsets)
     # Every validation_every-th training frame pair chooses among the models (never the held-aside pairs).
     is_val = (np.arange(len(everything.frame_pairs)) % max(config.validation_every, 1)) == max(config.validation_every, 1) - 1

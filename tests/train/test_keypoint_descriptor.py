@@ -136,3 +136,15 @@ def test_corrupt_checkpoint_names_the_file(tmp_path: Path) -> None:
         load_descriptor_checkpoint(path)
     with pytest.raises(InputError, match="does not exist"):
         load_descriptor_checkpoint(tmp_path / "missing.pt")
+
+
+def test_row_stack_addresses_several_stores_as_one() -> None:
+    from stages.train.keypoint_finetune import RowStack
+
+    rng = np.random.default_rng(0)
+    parts = [rng.standard_normal((n, 4)).astype(np.float16) for n in (3, 0, 5)]
+    stack, whole = RowStack(parts), np.concatenate(parts)
+    rows = np.array([7, 0, 3, 2, 5])
+    np.testing.assert_array_equal(stack[rows], whole[rows].astype(np.float32))
+    np.testing.assert_array_equal(stack[3:6], whole[3:6])
+    assert len(stack) == 8 and stack.shape == (8, 4)
