@@ -475,6 +475,9 @@ def annotate(
                 log.error("Skipping pass 1: %s", exc)
                 ctx1 = None
             tuned = None if ctx1 is None else ctx1.config.estimate.features.checkpoint
+            if not learned and not dry_run and tuned is not None and Path(tuned).is_file() and _kept_rootsift(tuned):
+                log.info("Skipping pass 1: the fine-tuning kept plain RootSIFT (it matched best on its validation pairs)")
+                ctx1 = None
             if ctx1 is not None and ((dry_run and (learned or tuned is not None)) or Path(str(tuned)).is_file()):
                 reports.extend(_estimate(ctx1, chosen, force, dry_run, pass_=1, executor=units_on))
                 run_labels.append(estimate_label(backend_name, 1))
@@ -506,6 +509,16 @@ def annotate(
     if not dry_run:
         _print_quality(ctx, labels)
     _finish(reports)
+
+
+def _kept_rootsift(checkpoint: str) -> bool:
+    """Whether a keypoint-descriptor checkpoint is the untrained model (pass 1 would repeat pass 0)."""
+    from stages.train.keypoint_descriptor import is_identity, load_descriptor_checkpoint
+
+    try:
+        return is_identity(load_descriptor_checkpoint(checkpoint)[0])
+    except InputError:
+        return False  # pass 1's features unit reports the broken file
 
 
 def _print_quality(ctx: RunContext, labels: list[str]) -> None:

@@ -125,6 +125,11 @@ def seeded_model(seed: int, dim: int = 128, hidden: int = 256) -> ResidualDescri
     return model
 
 
+def is_identity(model: ResidualDescriptor) -> bool:
+    """True when the model's residual is zero: it gives back RootSIFT (the untrained model was kept)."""
+    return bool((model.fc2.weight == 0).all() and (model.fc2.bias == 0).all())
+
+
 @torch.no_grad()
 def describe(model: ResidualDescriptor, descriptors: np.ndarray, chunk: int = 65536) -> np.ndarray:
     """RootSIFT descriptors [K x D] (any float dtype) -> adapted descriptors [K x D] float32, unit norm."""

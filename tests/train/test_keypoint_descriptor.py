@@ -25,6 +25,7 @@ from stages.train.keypoint_descriptor import (
     FAULT_ENV,
     describe,
     file_sha256,
+    is_identity,
     load_descriptor_checkpoint,
     save_descriptor_checkpoint,
     seeded_model,
@@ -104,7 +105,7 @@ def test_training_lowers_the_held_out_loss(tmp_path: Path) -> None:
                               heldout=held, run_fingerprint="t")
     assert result.steps == 60 and result.heldout_loss < 0.8 * result.heldout_loss_before
     model, meta = load_descriptor_checkpoint(result.checkpoint)
-    assert meta["steps"] == 60
+    assert meta["steps"] == 60 and not is_identity(model) and is_identity(seeded_model(1))
     out = describe(model, descriptors[:5])
     np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-5)
 

@@ -99,6 +99,16 @@ def test_killed_finetune_resumes_to_the_same_checkpoint(annotated, tmp_path: Pat
     assert file_sha256(checkpoint) == expected
 
 
+def test_pass1_is_skipped_when_the_fine_tuning_keeps_rootsift(annotated, tmp_path: Path) -> None:
+    root, run, _ = annotated
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    # A learning rate too small to change any match: validation ties, and ties go to RootSIFT.
+    code, out = cli("annotate", "--dataset", "folder", "--root", root, "--run-dir", copy, "--until", "finetune",
+                    *SETTINGS, "--set", "keypoint_finetune.lr=1e-12")
+    assert code == 0 and "finetune: 1 written" in out and "Skipping pass 1: the fine-tuning kept plain RootSIFT" in out, out
+
+
 def test_corrupt_checkpoint_fails_pass1_naming_the_file(annotated, tmp_path: Path) -> None:
     _, run, _ = annotated
     copy = tmp_path / "run"
