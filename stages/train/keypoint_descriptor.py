@@ -78,7 +78,7 @@ class KeypointFinetuneConfig:
     eval_every: int = 50
     ratio: float = 0.85
     budget_s: float | None = None
-    budget_share: float = 0.1
+    budget_share: float = 0.06  # of training; positives and the held-aside check come on top
     min_budget_s: float = 5.0
     holdout_every: int = 4
     holdout_gaps: tuple[int, ...] = (8, 12, 16)
@@ -345,11 +345,11 @@ def _train(descriptors: np.ndarray, positives: Positives, out_dir: Path, config:
                 optimizer.step()
                 history.append(float(loss.detach()))
             step += 1
-            elapsed += time.perf_counter() - start
             if fault and step == fault:
                 os.kill(os.getpid(), signal.SIGKILL)
             if step % config.eval_every == 0:
                 validate()
+            elapsed += time.perf_counter() - start  # the validation counts against the budget too
             if step % config.checkpoint_every == 0:
                 save()
         if stopped:
