@@ -72,6 +72,8 @@ class KeypointFinetuneConfig:
     lr: float = 3e-3
     weight_decay: float = 1e-4
     margin: float = 1.0
+    loss: str = "triplet"  # or "infonce" (softmax over the in-batch negatives, both directions)
+    temperature: float = 0.05
     negative_radius_m: float = 0.05
     checkpoint_every: int = 100
     validation_every: int = 6
@@ -94,6 +96,8 @@ class KeypointFinetuneConfig:
             raise ValueError(f"keypoint_finetune.budget_share must be in (0, 1], got {self.budget_share}")
         if self.checkpoint_every < 1:
             raise ValueError("keypoint_finetune.checkpoint_every must be >= 1")
+        if self.loss not in ("triplet", "infonce"):
+            raise ValueError(f"keypoint_finetune.loss must be 'triplet' or 'infonce', got {self.loss!r}")
 
     def identity(self) -> dict[str, Any]:
         """What a resumed run must share with the run it continues (not the budget or the bookkeeping)."""
@@ -192,6 +196,16 @@ def triplet_loss(a: torch.Tensor, p: torch.Tensor, same_place: torch.Tensor, mar
     return F.relu(margin + pos - neg).mean()
 
 
+def infonce_loss(a: torch.Tensor, p: torch.Tensor, same_place: torch.Tensor, temperature: float) -> torch.Tensor:
+    """InfoNCE: each positive against every in-batch negative of a (rows) and of p (columns); a, p [B x D]
+    unit descriptors, same_place [B x B] bool pairs that are not negatives (the diagonal is the positive)."""
+    logits = (a @ p.T) / temperature
+    eye = torch.eye(len(a), dtype=torch.bool)
+    logits = logits.masked_fill(same_place & ~eye, float("-inf"))
+    target = torch.arange(len(a))
+    return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
+
+
 def sample_batch(positives: Positives, batch: int, pairs_per_batch: int, rng: np.random.Generator) -> np.ndarray:
     """Indices [<= B] into ``positives``: from ``pairs_per_batch`` frame pairs drawn by their size."""
     counts = np.bincount(positives.pair, minlength=len(positives.frame_pairs))
@@ -213,7 +227,10 @@ def batch_loss(model: ResidualDescriptor, descriptors: np.ndarray, positives: Po
     world = torch.from_numpy(positives.world[idx])
     pair = torch.from_numpy(positives.pair[idx].astype(np.int64))
     near = (torch.cdist(world, world) < config.negative_radius_m) & (pair[:, None] == pair[None, :])
-    return triplet_loss(a, p, near | torch.eye(len(idx), dtype=torch.bool), config.margin)
+    same = near | torch.eye(len(idx), dtype=torch.bool)
+    if config.loss == "infonce":
+        return infonce_loss(a, p, same, config.temperature)
+    return triplet_loss(a, p, same, config.margin)
 
 
 @torch.no_grad()
