@@ -72,7 +72,7 @@ class KeypointFinetuneConfig:
     lr: float = 3e-3
     weight_decay: float = 1e-4
     margin: float = 1.0
-    loss: str = "triplet"  # or "infonce" (softmax over the in-batch negatives, both directions)
+    loss: str = "infonce"  # or "triplet" (HardNet-style; it collapsed to loss = margin in a 48-frame run)
     temperature: float = 0.05
     negative_radius_m: float = 0.05
     checkpoint_every: int = 100
