@@ -190,8 +190,10 @@ def run_adapted(name: str, root: Path, kind: str, run_dir: Path, pass1: bool, se
                          "estimator_s": float(read_metadata(ctx.layout.poses("rootsift-pass0", sequence))["runtime_s"]),
                          "finetune_s": float(meta.get("runtime_s", "nan")), "train_steps": ckpt_row["steps"],
                          "train_s": ckpt_row["train_seconds"]})
-    print(f"{name}: pass 0 {pass0_wall:.0f} s, finetune {finetune_wall:.0f} s "
-          f"({100 * finetune_wall / max(pass0_wall, 1e-9):.0f}% of pass 0; {ckpt_row['steps']} steps)", flush=True)
+    estimator = sum(r["estimator_s"] for r in rows if r["features"] == "rootsift")
+    print(f"{name}: pass 0 took {estimator:.0f} s (estimator time, this run: {pass0_wall:.0f} s wall), fine-tuning "
+          f"{float(meta.get('runtime_s', 'nan')):.0f} s = {100 * float(meta.get('runtime_s', 'nan')) / max(estimator, 1e-9):.0f}% "
+          f"({ckpt_row['steps']} steps; this run: {finetune_wall:.0f} s wall)", flush=True)
     if pass1:
         ctx1 = pass_context(ctx, 1)
         run_chain(estimator_steps(ctx1, 1), ctx1.layout)
