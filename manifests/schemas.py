@@ -173,6 +173,13 @@ QUALITY = pa.schema(
         pa.field("calib_colour_from_depth", MATRIX4),  # the estimated rigid offset (depth camera -> colour camera)
         pa.field("calib_depth_scale", pa.float64()),  # world metres per sensor metre
         pa.field("calib_time_offset_s", pa.float64()),  # depth image taken at its timestamp + this
+        # Keypoint fine-tuning (pass >= 1, rootsift): the sequence's held-aside frame pairs, never trained on,
+        # registered with plain RootSIFT and with the adapted descriptors (median inliers / inlier residual).
+        pa.field("adapt_holdout_pairs", pa.int32()),
+        pa.field("adapt_inliers_rootsift", pa.float64()),
+        pa.field("adapt_inliers_adapted", pa.float64()),
+        pa.field("adapt_residual_rootsift_m", pa.float64()),
+        pa.field("adapt_residual_adapted_m", pa.float64()),
     ]
 )
 
@@ -206,7 +213,10 @@ CHECKPOINTS = pa.schema(
 ADDED_COLUMNS: dict[str, frozenset[str]] = {
     "quality": frozenset({"depth_agreement", "poses_from_pass", "depth_residual", "depth_residual_rejected",
                           "refinement_reason", "calib_offset_m", "calib_offset_deg", "calib_colour_from_depth",
-                          "calib_depth_scale", "calib_time_offset_s"})}
+                          "calib_depth_scale", "calib_time_offset_s",
+                          # keypoint fine-tuning's held-aside check
+                          "adapt_holdout_pairs", "adapt_inliers_rootsift", "adapt_inliers_adapted",
+                          "adapt_residual_rootsift_m", "adapt_residual_adapted_m"})}
 
 #: Every manifest kind by name. Later stages register theirs with :func:`register_schema`.
 SCHEMAS: dict[str, pa.Schema] = {
