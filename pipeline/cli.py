@@ -34,6 +34,7 @@ from .state import StateStore
 from .status import status_table
 from .steps import EvaluateStep, ExportStep, IngestStep
 from .steps.baseline_step import BaselineStep
+from .steps.report_step import ReportStep
 from .steps.finetune_step import FinetuneStep, pass_context
 from .train_cli import register as register_train
 from .steps.estimate_steps import ESTIMATOR_STAGES, estimate_label, estimator_steps
@@ -60,6 +61,7 @@ class StageName(str, enum.Enum):
     finetune = "finetune"
     export = "export"
     evaluate = "evaluate"
+    report = "report"
 
 
 class Method(str, enum.Enum):
@@ -319,15 +321,27 @@ def export(
     dataset: DatasetOpt = None, sequences: SequencesOpt = None, force: ForceOpt = False, dry_run: DryRunOpt = False,
     verbose: VerboseOpt = False, executor: ExecutorOpt = ExecutorKind.local, jobs: JobsOpt = 1,
     ray_address: RayAddressOpt = None, retries: RetriesOpt = 3,
+    voxel: Annotated[Optional[float], typer.Option("--voxel", help="Voxel size in metres of --format mesh (TSDF fusion; default 0.01).")] = None,
 ) -> None:
-    """Write poses as TUM (ETH3D submission), COLMAP, nerfstudio or ScanNet files."""
+    """Write poses as TUM (ETH3D submission), COLMAP, nerfstudio or ScanNet files, a fused mesh or a Rerun recording."""
     if out is not None and out.exists() and not out.is_dir():
         raise _fail(f"{out}: --out is a file; pass a folder")
+    if voxel is not None and format is not ExportFormat.MESH:
+        raise _fail(f"--voxel is a setting of --format mesh, not of --format {format.value}")
+    if voxel is not None and not voxel > 0:
+        raise _fail(f"--voxel {voxel}: the mesh voxel size must be > 0 metres (e.g. 0.01)")
+    if format is ExportFormat.RERUN:
+        from stages.export.rerun_export import RerunUnavailable, require_rerun
+
+        try:
+            require_rerun()
+        except RerunUnavailable as exc:
+            raise _fail(str(exc)) from exc
     config = _existing_config(dataset, run_dir, sequences)
     ctx = _start(config, verbose, "export", dry_run)
     _warn_if_ingest_is_out_of_date(ctx)
     pose_source = _guard(resolve_source, ctx, source.value, poses)
-    step = ExportStep(ctx, format, pose_source, out)
+    step = ExportStep(ctx, format, pose_source, out, voxel=voxel)
     report = _guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run,
                     executor=_executor(executor, jobs, ray_address, retries))
     if not dry_run:
@@ -390,6 +404,28 @@ def _trajectory_files(ctx: RunContext, trajectory: Path, sequence: str | None) -
 
 
 @app.command()
+def report(
+    run_dir: RunDirOpt = None, poses: PosesOpt = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="HTML file to write (default: <run-dir>/report.html).")] = None,
+    dataset: DatasetOpt = None, sequences: SequencesOpt = None, force: ForceOpt = False, dry_run: DryRunOpt = False,
+    verbose: VerboseOpt = False,
+) -> None:
+    """Write one self-contained HTML page of the run: summary, sortable sequence table, per-sequence pictures."""
+    if out is not None and out.is_dir():
+        raise _fail(f"{out}: --out is a folder; pass an .html file name")
+    config = _existing_config(dataset, run_dir, sequences)
+    ctx = _start(config, verbose, "report", dry_run)
+    if not ctx.ingested_sequences():
+        raise _fail(f"{ctx.layout.sequences}: no ingested sequence in this run directory; run `syncpose ingest` first")
+    pose_source = _guard(resolve_source, ctx, Source.poses.value, poses)
+    step = ReportStep(ctx, pose_source, out)
+    result = _guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run)
+    if step.path is not None:
+        log.info("open %s", step.path.as_uri())
+    _finish([result])
+
+
+@app.command()
 def status(run_dir: RunDirOpt = None, dataset: DatasetOpt = None, verbose: VerboseOpt = False) -> None:
     """Print a stage x sequence table: done / stale / failed (with reason) / pending."""
     config = _existing_config(dataset, run_dir, None)
@@ -429,8 +465,8 @@ def annotate(
     dataset: DatasetOpt = DatasetName.demo, root: RootOpt = None, run_dir: RunDirOpt = None,
     sequences: SequencesOpt = None,
     from_stage: Annotated[StageName, typer.Option("--from", help="First stage to run.")] = StageName.ingest,
-    until_stage: Annotated[StageName, typer.Option("--until", help="Last stage to run.")] = StageName.evaluate,
-    formats: Annotated[str, typer.Option("--formats", help="Comma-separated export formats.")] = "tum,colmap,nerfstudio,scannet",
+    until_stage: Annotated[StageName, typer.Option("--until", help="Last stage to run.")] = StageName.report,
+    formats: Annotated[str, typer.Option("--formats", help="Comma-separated export formats (mesh: TSDF-fused PLY + preview; rerun: .rrd, needs rerun-sdk).")] = "tum,colmap,nerfstudio,scannet,mesh",
     backend: BackendOpt = None, checkpoint: CheckpointOpt = None, settings: SetOpt = None,
     method: Annotated[Method, typer.Option("--method", help="syncpose (the estimator stages) or a baseline: colmap, glomap, open3d, orbslam3 (needs pip install syncpose[orbslam3]).")] = Method.syncpose,
     orb_vocabulary: Annotated[Optional[Path], typer.Option("--orb-vocabulary", help="ORBvoc.txt for --method orbslam3 (default: one built from the dataset's own frames).")] = None,
@@ -439,7 +475,7 @@ def annotate(
     verify_images: VerifyOpt = None, verbose: VerboseOpt = False, executor: ExecutorOpt = ExecutorKind.local,
     jobs: JobsOpt = 1, ray_address: RayAddressOpt = None, retries: RetriesOpt = 3,
 ) -> None:
-    """Run the whole plan for a dataset: ingest, features, match, sync, refine, export, evaluate."""
+    """Run the whole plan for a dataset: ingest, features, match, sync, refine, export, evaluate, report."""
     order = list(StageName)
     chosen = [s.value for s in order[order.index(from_stage): order.index(until_stage) + 1]]
     if not chosen:
@@ -489,8 +525,8 @@ def annotate(
         run_labels = [label]
     present = pose_labels(ctx)
     labels = [name for name in run_labels if name in present]
-    if label not in present and any(s in chosen for s in ("export", "evaluate")):
-        log.info("Skipping export and evaluate: no %s poses in %s", label, ctx.layout.manifests / "poses")
+    if label not in present and any(s in chosen for s in ("export", "evaluate", "report")):
+        log.info("Skipping export, evaluate and report: no %s poses in %s", label, ctx.layout.manifests / "poses")
     for name in labels:
         pose_source = resolve_source(ctx, Source.poses.value, name)
         if "export" in chosen and name == label:  # the last pass is exported; every pass is evaluated
@@ -500,6 +536,9 @@ def annotate(
         if "evaluate" in chosen:
             reports.append(_guard(run_stage, EvaluateStep(ctx, source=pose_source), ctx.layout, force=force, dry_run=dry_run,
                                   executor=_executor(executor, jobs, ray_address, retries)))
+    if "report" in chosen and label in present:  # last: it shows what the steps above wrote
+        reports.append(_guard(run_stage, ReportStep(ctx, resolve_source(ctx, Source.poses.value, label)), ctx.layout,
+                              force=force, dry_run=dry_run))
     if not dry_run:
         _print_quality(ctx, labels)
     _finish(reports)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from manifests import ManifestError, read_manifest, read_metadata
 from stages.common import InputError
-from stages.export import ExportFormat, export_sequence
+from stages.export import ExportFormat, MeshConfig, export_sequence
 
 from ..context import RunContext, manifest_fingerprint
 from ..fingerprint import fingerprint
@@ -20,12 +20,20 @@ log = logging.getLogger("syncpose.pipeline")
 class ExportStep(Stage):
     name = "export"
 
-    def __init__(self, ctx: RunContext, fmt: ExportFormat, source: PoseSource, out_dir: Path | None = None) -> None:
+    def __init__(self, ctx: RunContext, fmt: ExportFormat, source: PoseSource, out_dir: Path | None = None,
+                 voxel: float | None = None) -> None:
         self.ctx = ctx
         self.fmt = ExportFormat(fmt)
         self.source = source
         self.out_dir = (out_dir or ctx.layout.export_dir(source.label, self.fmt.value)).resolve()
         self.params = {"format": self.fmt.value, "source": source.label, "out": str(self.out_dir)}
+        self.mesh = None
+        if self.fmt is ExportFormat.MESH:  # ValueError naming the voxel size when it is not > 0
+            self.mesh = MeshConfig() if voxel is None else MeshConfig(voxel_size=voxel)
+            self.params["mesh"] = {"voxel_size": self.mesh.voxel_size, "depth_max_m": self.mesh.depth_max_m,
+                                   "max_blocks": self.mesh.max_blocks}
+        if self.fmt is ExportFormat.RERUN:
+            self.params["seed"] = ctx.config.seed
 
     def prepare(self) -> None:
         """An --out folder outside the run directory gets the leftovers of a killed export removed too."""
@@ -69,7 +77,8 @@ class ExportStep(Stage):
             if not self.source.is_ground_truth:
                 value = read_metadata(self.source.path(self.ctx, sequence)).get("runtime_s")
                 runtime = float(value) if value is not None else None
-            written = export_sequence(self.fmt, frames, poses, self.out_dir, runtime_s=runtime)
+            written = export_sequence(self.fmt, frames, poses, self.out_dir, runtime_s=runtime, mesh=self.mesh,
+                                      seed=self.ctx.config.seed)
             return UnitResult(list(written), f"{poses.num_rows} poses -> {self.fmt.value}")
 
         return Unit(self.name, sequence, fp, work, qualifier=self.qualifier, params=self.params)

@@ -10,6 +10,7 @@ import pyarrow as pa
 
 from .colmap import write_colmap
 from .inputs import join_frames_and_poses
+from .mesh import MeshConfig, write_mesh
 from .nerfstudio import write_nerfstudio
 from .scannet import write_scannet
 from .tum import write_tum
@@ -24,6 +25,8 @@ class ExportFormat(str, Enum):
     COLMAP = "colmap"
     NERFSTUDIO = "nerfstudio"
     SCANNET = "scannet"
+    MESH = "mesh"
+    RERUN = "rerun"
 
 
 def export_sequence(
@@ -32,6 +35,8 @@ def export_sequence(
     poses: pa.Table,
     out_dir: Path,
     runtime_s: float | None = None,
+    mesh: MeshConfig | None = None,
+    seed: int = 0,
 ) -> list[Path]:
     """Write the poses of one sequence in ``fmt`` under ``out_dir``; returns the files written.
 
@@ -42,6 +47,9 @@ def export_sequence(
         cam_from_world), ``<seq>/colmap_README.txt`` naming the folder image names are relative to.
       - nerfstudio: ``<seq>/transforms.json`` (OpenGL camera-to-world, depth paths, depth scale).
       - scannet: ``<seq>/pose/<frame index>.txt`` and ``<seq>/intrinsic/{intrinsic,extrinsic}_{color,depth}.txt``.
+      - mesh: ``<seq>.ply`` (TSDF-fused coloured triangle mesh, settings ``mesh``; interpolated frames left
+        out) and ``<seq>_preview.png`` (see :mod:`stages.export.mesh`).
+      - rerun: ``<seq>.rrd`` (camera path, pinhole cameras with images, fused points; needs rerun-sdk).
 
     Frames without a pose are skipped (and logged). ``runtime_s`` is only used by the TUM format.
 
@@ -64,4 +72,10 @@ def export_sequence(
         return write_colmap(posed, out_dir)
     if fmt is ExportFormat.NERFSTUDIO:
         return write_nerfstudio(posed, out_dir)
+    if fmt is ExportFormat.MESH:
+        return write_mesh(frames, poses, out_dir, mesh)
+    if fmt is ExportFormat.RERUN:
+        from .rerun_export import write_rerun  # rerun-sdk is optional: imported only when asked for
+
+        return write_rerun(frames, poses, out_dir, seed=seed)
     return write_scannet(posed, out_dir, frame_indices=frames.column("index").to_pylist())

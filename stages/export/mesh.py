@@ -1,0 +1,256 @@
+"""A coloured triangle mesh per sequence: TSDF fusion of the posed RGB-D frames, plus a preview picture.
+
+Fusion uses Open3D's tensor ``VoxelBlockGrid`` (checked with open3d 0.20: it returns a mesh where the
+legacy ``ScalableTSDFVolume`` returns an empty one). Memory stays bounded on long sequences: frames are
+read one at a time and the number of voxel blocks is capped (``MeshConfig.max_blocks``); a frame whose
+new surface would exceed the cap is left out and counted (the log says how many, and which voxel size
+would help). Frames whose pose was interpolated (``pose_kind``) are never fused: their pose was not
+measured, so their depth would smear the surface.
+
+The preview is an orthographic splat of the mesh vertices drawn with matplotlib (Open3D's offscreen
+renderer needs a GPU or Vulkan, which headless CI machines lack), seen along the cameras' mean viewing
+direction so it looks like what the camera saw.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+
+from manifests import atomic_write_bytes
+from stages.common import InputError
+from stages.common.progress import track
+
+from .inputs import PosedFrames, join_frames_and_poses
+from .paths import sequence_dir
+
+logger = logging.getLogger("syncpose.export")
+
+#: Bytes one voxel block holds with the attributes fused here (tsdf, weight: float32; colour: 3 x float32).
+BYTES_PER_VOXEL = 4 + 4 + 12
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    """TSDF fusion settings. ``voxel_size`` and ``depth_max_m`` in metres."""
+
+    voxel_size: float = 0.01
+    depth_max_m: float = 4.0
+    block_resolution: int = 8  # voxels per block side
+    max_blocks: int = 40_000  # cap on voxel blocks: 40,000 x 512 voxels x 20 B = 0.4 GB
+    trunc_voxels: float = 4.0  # truncation distance in voxels
+    weight_threshold: float = 1.0  # a voxel needs this much observation weight to make surface
+    preview_size: int = 640  # preview picture side, pixels
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.voxel_size) and self.voxel_size > 0):
+            raise ValueError(f"mesh voxel size must be a positive number of metres, got {self.voxel_size!r}")
+        if not self.depth_max_m > 0:
+            raise ValueError(f"mesh depth_max_m must be > 0, got {self.depth_max_m!r}")
+        if self.max_blocks < 1 or self.block_resolution < 1:
+            raise ValueError("mesh max_blocks and block_resolution must be >= 1")
+
+    @property
+    def max_bytes(self) -> int:
+        """Upper bound of the voxel memory the grid may take."""
+        return self.max_blocks * self.block_resolution ** 3 * BYTES_PER_VOXEL
+
+
+@dataclass
+class FusionResult:
+    """What :func:`fuse_mesh` made: the legacy Open3D mesh and what went into it."""
+
+    mesh: object  # open3d.geometry.TriangleMesh
+    frames_fused: int
+    frames_over_budget: int
+    blocks: int
+
+
+def _read(path: str, flags: int, what: str) -> np.ndarray:
+    image = cv2.imread(path, flags)
+    if image is None:
+        problem = "does not exist" if not Path(path).exists() else "cannot be decoded (corrupt or not an image)"
+        raise InputError(path, f"{what} image {problem}")
+    return image
+
+
+def fusable(posed: PosedFrames, pose_kinds: list[str | None] | None) -> np.ndarray:
+    """[N] bool: the posed frames that may be fused (every one whose pose was not interpolated)."""
+    if pose_kinds is None:
+        return np.ones(len(posed), dtype=bool)
+    return np.asarray([kind != "interpolated" for kind in pose_kinds], dtype=bool)
+
+
+def fuse_mesh(posed: PosedFrames, keep: np.ndarray, config: MeshConfig) -> FusionResult:
+    """TSDF-fuse the frames of ``posed`` selected by ``keep`` [N bool] into a coloured triangle mesh.
+
+    Poses are world_from_cam [N x 4 x 4] (OpenCV axes); Open3D's integrate takes the extrinsic
+    cam_from_world, so each pose is inverted here. Intrinsics use the ETH3D convention ((0, 0) is the
+    centre of the top-left pixel), which is also Open3D's.
+    """
+    import open3d as o3d
+    import open3d.core as o3c
+
+    device = o3c.Device("CPU:0")
+    grid = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_channels=((1), (1), (3)), voxel_size=float(config.voxel_size),
+        block_resolution=int(config.block_resolution), block_count=int(config.max_blocks), device=device)
+    fused = over_budget = 0
+    indices = np.flatnonzero(keep)
+    for k in track(indices, f"{posed.sequence}: fusing mesh", total=len(indices)):
+        depth_raw = _read(posed.depth_path[k], cv2.IMREAD_UNCHANGED, "depth")
+        if depth_raw.dtype != np.uint16 or depth_raw.ndim != 2:
+            raise InputError(posed.depth_path[k], f"depth image must be 16-bit one-channel, got {depth_raw.dtype} "
+                             f"with shape {depth_raw.shape}")
+        colour = _read(posed.rgb_path[k], cv2.IMREAD_COLOR, "colour")[:, :, ::-1]  # BGR -> RGB
+        if colour.shape[:2] != depth_raw.shape:
+            colour = cv2.resize(colour, (depth_raw.shape[1], depth_raw.shape[0]), interpolation=cv2.INTER_AREA)
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_raw)))
+        image = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(colour, dtype=np.uint8)))
+        intrinsic = o3c.Tensor(np.array([[posed.fx[k], 0, posed.cx[k]], [0, posed.fy[k], posed.cy[k]], [0, 0, 1]]),
+                               o3c.float64)
+        extrinsic = o3c.Tensor(np.linalg.inv(posed.world_from_cam[k]), o3c.float64)  # cam_from_world
+        scale = float(posed.depth_scale[k])
+        blocks = grid.compute_unique_block_coordinates(depth, intrinsic, extrinsic, scale, config.depth_max_m,
+                                                       config.trunc_voxels)
+        if blocks.shape[0] == 0:
+            continue
+        _, found = grid.hashmap().find(blocks)
+        new = int(blocks.shape[0] - found.to(o3c.int64).sum().item())
+        if grid.hashmap().size() + new > config.max_blocks:
+            over_budget += 1
+            continue
+        grid.integrate(blocks, depth, image, intrinsic, extrinsic, scale, config.depth_max_m, config.trunc_voxels)
+        fused += 1
+    if over_budget:
+        logger.warning("%s: %d of %d frames were left out of the mesh: their new surface would pass the cap of "
+                       "%d voxel blocks (~%.1f GB); a larger --voxel covers more space in the same memory",
+                       posed.sequence, over_budget, len(indices), config.max_blocks, config.max_bytes / 1e9)
+    mesh = grid.extract_triangle_mesh(weight_threshold=config.weight_threshold).to_legacy()
+    if mesh.has_vertex_colors():
+        colours = np.asarray(mesh.vertex_colors)
+        if colours.size and colours.max() > 1.5:  # fused from uint8 images: 0..255
+            mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(colours / 255.0, 0.0, 1.0))
+    return FusionResult(mesh, fused, over_budget, int(grid.hashmap().size()))
+
+
+def view_axes(world_from_cam: np.ndarray) -> np.ndarray:
+    """[3 x 3] rows: image right, image down, viewing direction, from the mean camera axes of [N x 4 x 4]."""
+    forward = world_from_cam[:, :3, 2].mean(axis=0)
+    down = world_from_cam[:, :3, 1].mean(axis=0)
+    forward = forward / (np.linalg.norm(forward) or 1.0)
+    down = down - forward * float(down @ forward)
+    if np.linalg.norm(down) < 1e-9:  # cameras looking every which way: any perpendicular will do
+        down = np.cross(forward, [1.0, 0.0, 0.0] if abs(forward[0]) < 0.9 else [0.0, 1.0, 0.0])
+    down = down / np.linalg.norm(down)
+    right = np.cross(down, forward)
+    return np.stack([right, down, forward])
+
+
+def render_preview(vertices: np.ndarray, colours: np.ndarray, world_from_cam: np.ndarray, size: int = 640,
+                   title: str | None = None) -> bytes:
+    """PNG bytes of an orthographic splat of mesh ``vertices`` [V x 3] with ``colours`` [V x 3] (0-1),
+    seen along the cameras' mean viewing direction (camera path drawn in red)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    axes = view_axes(world_from_cam)
+    centre = vertices.mean(axis=0) if len(vertices) else world_from_cam[:, :3, 3].mean(axis=0)
+    v = (vertices - centre) @ axes.T
+    cams = (world_from_cam[:, :3, 3] - centre) @ axes.T
+    order = np.argsort(-v[:, 2])  # far first: near points are drawn over them
+    fig = plt.figure(figsize=(size / 100, size / 100), dpi=100)
+    ax = fig.add_axes((0, 0, 1, 1) if title is None else (0, 0, 1, 0.93))
+    if len(v):
+        lo, hi = np.percentile(v[:, :2], [0.5, 99.5], axis=0)
+        span = float(max(hi - lo)) or 1.0
+        marker = max(0.3, (size / span * 0.012) ** 2 * 0.3)
+        ax.scatter(v[order, 0], -v[order, 1], c=np.clip(colours[order], 0, 1), s=marker, marker="s", linewidths=0)
+        pad = 0.05 * span
+        mid = (lo + hi) / 2
+        ax.set_xlim(mid[0] - span / 2 - pad, mid[0] + span / 2 + pad)
+        ax.set_ylim(-(mid[1] + span / 2 + pad), -(mid[1] - span / 2 - pad))
+    ax.plot(cams[:, 0], -cams[:, 1], "-", color="tab:red", lw=1.2)
+    ax.set_aspect("equal")
+    ax.set_axis_off()
+    ax.set_facecolor("white")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=100, facecolor="white")
+    plt.close(fig)
+    return buffer.getvalue()
+
+
+def _write_ply(mesh: object, path: Path) -> Path:
+    """Write the mesh as binary PLY atomically (a killed write leaves only a ``.*.tmp`` folder)."""
+    import open3d as o3d
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        tmp = scratch / path.name
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False,
+                                          write_vertex_colors=True):
+            raise OSError(f"{path}: Open3D could not write the mesh")
+        with open(tmp, "rb") as handle:
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return path
+
+
+def mesh_paths(out_dir: Path, sequence: str) -> tuple[Path, Path]:
+    """(``<out>/<seq>.ply``, ``<out>/<seq>_preview.png``)."""
+    sequence_dir(out_dir, sequence)  # validates the name
+    return Path(out_dir) / f"{sequence}.ply", Path(out_dir) / f"{sequence}_preview.png"
+
+
+def write_mesh(frames: pa.Table, poses: pa.Table, out_dir: Path, config: MeshConfig | None = None) -> list[Path]:
+    """Fuse one sequence into ``out_dir/<seq>.ply`` and draw ``out_dir/<seq>_preview.png``; returns both.
+
+    Raises:
+        ValueError: no frame with a measured (non-interpolated) pose, or a fusion that made no surface.
+    """
+    config = config or MeshConfig()
+    kinds_by_frame: dict[int, str | None] = {}
+    if "pose_kind" in poses.column_names:
+        kinds_by_frame = dict(zip(poses.column("frame_index").to_pylist(), poses.column("pose_kind").to_pylist()))
+    posed = join_frames_and_poses(frames, poses)
+    kinds = [kinds_by_frame.get(int(i)) for i in posed.frame_index] if kinds_by_frame else None
+    keep = fusable(posed, kinds)
+    if not keep.any():
+        raise ValueError(f"{posed.sequence}: every one of its {len(posed)} poses is interpolated; no measured "
+                         "pose to fuse a mesh from")
+    skipped = int((~keep).sum())
+    result = fuse_mesh(posed, keep, config)
+    mesh = result.mesh
+    if len(mesh.triangles) == 0:
+        raise ValueError(f"{posed.sequence}: TSDF fusion of {result.frames_fused} frames made no surface "
+                         f"(voxel {config.voxel_size} m, depth up to {config.depth_max_m} m): check the depth images")
+    ply, preview = mesh_paths(out_dir, posed.sequence)
+    _write_ply(mesh, ply)
+    vertices, colours = np.asarray(mesh.vertices), np.asarray(mesh.vertex_colors)
+    if len(colours) != len(vertices):
+        colours = np.full_like(vertices, 0.6)
+    title = (f"{posed.sequence}: {len(vertices):,} vertices, {result.frames_fused} frames fused, "
+             f"voxel {config.voxel_size * 100:g} cm")
+    atomic_write_bytes(preview, render_preview(vertices, colours, posed.world_from_cam[keep],
+                                               config.preview_size, title))
+    logger.info("%s: mesh with %d vertices and %d triangles from %d frames (%d interpolated left out, %d over the "
+                "block cap; %d blocks) -> %s", posed.sequence, len(vertices), len(mesh.triangles),
+                result.frames_fused, skipped, result.frames_over_budget, result.blocks, ply)
+    return [ply, preview]
