@@ -326,6 +326,7 @@ def export(
     """Write poses as TUM (ETH3D submission), COLMAP, nerfstudio or ScanNet files, a fused mesh or a Rerun recording."""
     if out is not None and out.exists() and not out.is_dir():
         raise _fail(f"{out}: --out is a file; pass a folder")
+    setup_logging(verbose)  # the checks below log their errors
     if voxel is not None and format is not ExportFormat.MESH:
         raise _fail(f"--voxel is a setting of --format mesh, not of --format {format.value}")
     if voxel is not None and not voxel > 0:

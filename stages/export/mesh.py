@@ -7,14 +7,13 @@ new surface would exceed the cap is left out and counted (the log says how many,
 would help). Frames whose pose was interpolated (``pose_kind``) are never fused: their pose was not
 measured, so their depth would smear the surface.
 
-The preview is an orthographic splat of the mesh vertices drawn with matplotlib (Open3D's offscreen
-renderer needs a GPU or Vulkan, which headless CI machines lack), seen along the cameras' mean viewing
-direction so it looks like what the camera saw.
+The preview is an orthographic, z-buffered splat of the mesh vertices, shaded by their normals (Open3D's
+offscreen renderer needs EGL or Vulkan, which headless CI machines lack), seen along the cameras' mean
+viewing direction so it looks like what the camera saw.
 """
 
 from __future__ import annotations
 
-import io
 import logging
 import os
 import shutil
@@ -139,8 +138,10 @@ def fuse_mesh(posed: PosedFrames, keep: np.ndarray, config: MeshConfig) -> Fusio
     mesh = grid.extract_triangle_mesh(weight_threshold=config.weight_threshold).to_legacy()
     if mesh.has_vertex_colors():
         colours = np.asarray(mesh.vertex_colors)
-        if colours.size and colours.max() > 1.5:  # fused from uint8 images: 0..255
-            mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(colours / 255.0, 0.0, 1.0))
+        if colours.size:
+            if colours.max() > 1.5:  # fused from uint8 images: 0..255
+                colours = colours / 255.0
+            mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(colours, 0.0, 1.0))
     return FusionResult(mesh, fused, over_budget, int(grid.hashmap().size()))
 
 
@@ -158,40 +159,54 @@ def view_axes(world_from_cam: np.ndarray) -> np.ndarray:
 
 
 def render_preview(vertices: np.ndarray, colours: np.ndarray, world_from_cam: np.ndarray, size: int = 640,
-                   title: str | None = None) -> bytes:
-    """PNG bytes of an orthographic splat of mesh ``vertices`` [V x 3] with ``colours`` [V x 3] (0-1),
-    seen along the cameras' mean viewing direction (camera path drawn in red)."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
+                   title: str | None = None, normals: np.ndarray | None = None, voxel: float = 0.01) -> bytes:
+    """PNG bytes of an orthographic z-buffered splat of mesh ``vertices`` [V x 3] with ``colours`` [V x 3]
+    (0-1) and optional ``normals`` [V x 3] (shading), seen along the cameras' mean viewing direction; the
+    camera path of ``world_from_cam`` [N x 4 x 4] drawn in red."""
     axes = view_axes(world_from_cam)
     centre = vertices.mean(axis=0) if len(vertices) else world_from_cam[:, :3, 3].mean(axis=0)
     v = (vertices - centre) @ axes.T
     cams = (world_from_cam[:, :3, 3] - centre) @ axes.T
-    order = np.argsort(-v[:, 2])  # far first: near points are drawn over them
-    fig = plt.figure(figsize=(size / 100, size / 100), dpi=100)
-    ax = fig.add_axes((0, 0, 1, 1) if title is None else (0, 0, 1, 0.93))
+    top = 28 if title else 0
+    canvas = np.full((size + top, size, 3), 255, dtype=np.uint8)
     if len(v):
         lo, hi = np.percentile(v[:, :2], [0.5, 99.5], axis=0)
         span = float(max(hi - lo)) or 1.0
-        marker = max(0.3, (size / span * 0.012) ** 2 * 0.3)
-        ax.scatter(v[order, 0], -v[order, 1], c=np.clip(colours[order], 0, 1), s=marker, marker="s", linewidths=0)
-        pad = 0.05 * span
+        scale = 0.92 * size / span
         mid = (lo + hi) / 2
-        ax.set_xlim(mid[0] - span / 2 - pad, mid[0] + span / 2 + pad)
-        ax.set_ylim(-(mid[1] + span / 2 + pad), -(mid[1] - span / 2 - pad))
-    ax.plot(cams[:, 0], -cams[:, 1], "-", color="tab:red", lw=1.2)
-    ax.set_aspect("equal")
-    ax.set_axis_off()
-    ax.set_facecolor("white")
+        px = ((v[:, :2] - mid) * scale + size / 2).round().astype(np.int64)
+        shade = np.ones(len(v))
+        if normals is not None and len(normals) == len(v):
+            shade = 0.55 + 0.45 * np.abs(normals @ axes[2])
+        rgb = (np.clip(colours * shade[:, None], 0, 1) * 255).astype(np.uint8)[:, ::-1]  # RGB -> BGR for cv2
+        order = np.argsort(-v[:, 2])  # far first, so nearer vertices overwrite them
+        radius = max(1, int(np.ceil(voxel * scale * 0.5)))  # a vertex covers about one voxel
+        image = canvas[top:]
+        filled = np.zeros((size, size), dtype=np.uint8)
+        for dy in range(-radius + 1, radius):
+            for dx in range(-radius + 1, radius):
+                x, y = px[order, 0] + dx, px[order, 1] + dy
+                ok = (x >= 0) & (x < size) & (y >= 0) & (y < size)
+                image[y[ok], x[ok]] = rgb[order][ok]
+                filled[y[ok], x[ok]] = 1
+        # Pinholes between splats (a pixel with surface all around) take the mean colour of their neighbours.
+        closed = cv2.morphologyEx(filled, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+        holes = (closed > 0) & (filled == 0)
+        if holes.any():
+            weight = cv2.blur(filled.astype(np.float32), (5, 5))
+            blurred = cv2.blur(image.astype(np.float32) * filled[:, :, None], (5, 5))
+            mean = blurred / np.maximum(weight, 1e-6)[:, :, None]
+            image[holes] = np.clip(mean[holes], 0, 255).astype(np.uint8)
+        path = ((cams[:, :2] - mid) * scale + size / 2).round().astype(np.int32)
+        if len(path) > 1:
+            cv2.polylines(image, [path.reshape(-1, 1, 2)], False, (40, 40, 200), 2, cv2.LINE_AA)
+        cv2.circle(image, tuple(int(c) for c in path[0]), 4, (0, 0, 0), -1, cv2.LINE_AA)
     if title:
-        fig.suptitle(title, fontsize=9)
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=100, facecolor="white")
-    plt.close(fig)
-    return buffer.getvalue()
+        cv2.putText(canvas, title, (8, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (30, 30, 30), 1, cv2.LINE_AA)
+    ok, data = cv2.imencode(".png", canvas, [cv2.IMWRITE_PNG_COMPRESSION, 6])
+    if not ok:
+        raise ValueError("could not encode the mesh preview")
+    return data.tobytes()
 
 
 def _write_ply(mesh: object, path: Path) -> Path:
@@ -243,13 +258,14 @@ def write_mesh(frames: pa.Table, poses: pa.Table, out_dir: Path, config: MeshCon
                          f"(voxel {config.voxel_size} m, depth up to {config.depth_max_m} m): check the depth images")
     ply, preview = mesh_paths(out_dir, posed.sequence)
     _write_ply(mesh, ply)
+    mesh.compute_vertex_normals()
     vertices, colours = np.asarray(mesh.vertices), np.asarray(mesh.vertex_colors)
     if len(colours) != len(vertices):
         colours = np.full_like(vertices, 0.6)
     title = (f"{posed.sequence}: {len(vertices):,} vertices, {result.frames_fused} frames fused, "
              f"voxel {config.voxel_size * 100:g} cm")
-    atomic_write_bytes(preview, render_preview(vertices, colours, posed.world_from_cam[keep],
-                                               config.preview_size, title))
+    atomic_write_bytes(preview, render_preview(vertices, colours, posed.world_from_cam[keep], config.preview_size,
+                                               title, np.asarray(mesh.vertex_normals), config.voxel_size))
     logger.info("%s: mesh with %d vertices and %d triangles from %d frames (%d interpolated left out, %d over the "
                 "block cap; %d blocks) -> %s", posed.sequence, len(vertices), len(mesh.triangles),
                 result.frames_fused, skipped, result.frames_over_budget, result.blocks, ply)

@@ -149,8 +149,9 @@ def write_rerun(frames: pa.Table, poses: pa.Table, out_dir: Path, config: RerunC
         if cloud:
             pts, cols = voxel_thin(np.concatenate(cloud), np.concatenate(cloud_colours), config.point_voxel_m)
             rec.log("world/points", rr.Points3D(pts, colors=cols, radii=config.point_voxel_m / 2), static=True)
-        rec.flush(blocking=True)
+        rec.flush()
         rec.disconnect()
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; exports are meant to be shared
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
