@@ -135,6 +135,8 @@ def fuse_mesh(posed: PosedFrames, keep: np.ndarray, config: MeshConfig) -> Fusio
         logger.warning("%s: %d of %d frames were left out of the mesh: their new surface would pass the cap of "
                        "%d voxel blocks (~%.1f GB); a larger --voxel covers more space in the same memory",
                        posed.sequence, over_budget, len(indices), config.max_blocks, config.max_bytes / 1e9)
+    if fused == 0:  # nothing integrated: Open3D cannot extract from an empty grid
+        return FusionResult(o3d.geometry.TriangleMesh(), 0, over_budget, 0)
     mesh = grid.extract_triangle_mesh(weight_threshold=config.weight_threshold).to_legacy()
     if mesh.has_vertex_colors():
         colours = np.asarray(mesh.vertex_colors)
@@ -270,3 +272,18 @@ def write_mesh(frames: pa.Table, poses: pa.Table, out_dir: Path, config: MeshCon
                 "block cap; %d blocks) -> %s", posed.sequence, len(vertices), len(mesh.triangles),
                 result.frames_fused, skipped, result.frames_over_budget, result.blocks, ply)
     return [ply, preview]
+
+
+def chamfer_distance(a: np.ndarray, b: np.ndarray, max_points: int = 200_000, seed: int = 0) -> float:
+    """Symmetric Chamfer distance (metres) between point sets [A x 3] and [B x 3]: the mean of the two mean
+    nearest-neighbour distances (each set thinned to ``max_points`` seeded random points first)."""
+    from scipy.spatial import cKDTree
+
+    if not len(a) or not len(b):
+        raise ValueError("chamfer distance of an empty point set")
+    rng = np.random.default_rng(seed)
+    a = a[rng.choice(len(a), max_points, replace=False)] if len(a) > max_points else a
+    b = b[rng.choice(len(b), max_points, replace=False)] if len(b) > max_points else b
+    d_ab, _ = cKDTree(b).query(a)
+    d_ba, _ = cKDTree(a).query(b)
+    return float((d_ab.mean() + d_ba.mean()) / 2.0)

@@ -44,6 +44,7 @@ section.sequence.failed { border-color:#e8b4ae; }
 .figures { display:flex; flex-wrap:wrap; gap:14px; }
 figure { margin:8px 0; }
 .figures figure { flex:1 1 100%; max-width:960px; }
+.figures figure.square { max-width:600px; }
 .figures img { width:100%; height:auto; border:1px solid var(--line); border-radius:4px; background:#fff; }
 figcaption { color:var(--muted); font-size:12px; margin-top:3px; }
 .strip { display:flex; gap:6px; overflow-x:auto; padding:6px 0 2px; }

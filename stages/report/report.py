@@ -168,15 +168,17 @@ def _section(inputs: SequenceInputs, label: str, base: Path, config: ReportConfi
                              "Against the ground truth: aligned trajectories and error over time"))
     if _opt(inputs.mesh_preview):
         preview = shrink(read_image(inputs.mesh_preview), config.picture_width)
-        parts.append(_figure(data_uri(jpeg(preview, 85), "image/jpeg"), "Fused mesh (TSDF), orthographic preview"))
+        parts.append(_figure(data_uri(jpeg(preview, 85), "image/jpeg"), "Fused mesh (TSDF), orthographic preview",
+                             "square"))
     parts.append("</div>")
     parts.append(_thumbnails(frames, config))
     parts.append("</section>")
     return "\n".join(parts)
 
 
-def _figure(uri: str, caption: str) -> str:
-    return f'<figure><img src="{uri}" alt="{html.escape(caption)}"><figcaption>{html.escape(caption)}</figcaption></figure>'
+def _figure(uri: str, caption: str, cls: str = "") -> str:
+    klass = f' class="{cls}"' if cls else ""
+    return f'<figure{klass}><img src="{uri}" alt="{html.escape(caption)}"><figcaption>{html.escape(caption)}</figcaption></figure>'
 
 
 def _thumbnails(frames, config: ReportConfig) -> str:  # noqa: ANN001 - a FRAMES table

@@ -67,10 +67,14 @@ class TableReader(HTMLParser):
             self._cell.append(data)
 
 
-def read_page(path: Path) -> TableReader:
+def read_page_text(text: str) -> TableReader:
     reader = TableReader()
-    reader.feed(path.read_text(encoding="utf-8"))
+    reader.feed(text)
     return reader
+
+
+def read_page(path: Path) -> TableReader:
+    return read_page_text(path.read_text(encoding="utf-8"))
 
 
 @pytest.fixture(scope="module")
