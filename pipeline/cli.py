@@ -532,7 +532,8 @@ def annotate(
         pose_source = resolve_source(ctx, Source.poses.value, name)
         if "export" in chosen and name == label:  # the last pass is exported; every pass is evaluated
             for fmt in export_formats:
-                reports.append(_guard(run_stage, ExportStep(ctx, fmt, pose_source), ctx.layout, force=force, dry_run=dry_run,
+                reports.append(_guard(run_stage, ExportStep(ctx, fmt, pose_source, skip_unfusable=True), ctx.layout,
+                                      force=force, dry_run=dry_run,
                                       executor=_executor(executor, jobs, ray_address, retries)))
         if "evaluate" in chosen:
             reports.append(_guard(run_stage, EvaluateStep(ctx, source=pose_source), ctx.layout, force=force, dry_run=dry_run,

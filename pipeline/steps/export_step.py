@@ -21,7 +21,9 @@ class ExportStep(Stage):
     name = "export"
 
     def __init__(self, ctx: RunContext, fmt: ExportFormat, source: PoseSource, out_dir: Path | None = None,
-                 voxel: float | None = None) -> None:
+                 voxel: float | None = None, skip_unfusable: bool = False) -> None:
+        """``skip_unfusable`` (annotate): a mesh of a sequence whose every pose is interpolated is skipped with
+        a warning instead of failing its unit (asked for explicitly, ``export --format mesh`` fails it)."""
         self.ctx = ctx
         self.fmt = ExportFormat(fmt)
         self.source = source
@@ -34,6 +36,7 @@ class ExportStep(Stage):
                                    "max_blocks": self.mesh.max_blocks}
         if self.fmt is ExportFormat.RERUN:
             self.params["seed"] = ctx.config.seed
+        self.skip_unfusable = skip_unfusable and self.fmt is ExportFormat.MESH
 
     def prepare(self) -> None:
         """An --out folder outside the run directory gets the leftovers of a killed export removed too."""
@@ -52,11 +55,25 @@ class ExportStep(Stage):
             if not self.source.available(self.ctx, sequence):
                 log.warning("%s: no %s poses; not exported", sequence, self.source.label)
                 continue
+            if self.skip_unfusable and self._all_interpolated(sequence):
+                log.warning("Skipping the mesh of %s: every one of its %s poses is interpolated (%s)", sequence,
+                            self.source.label, self.source.path(self.ctx, sequence))
+                continue
             try:
                 units.append(self._unit(sequence))
             except (ManifestError, InputError, OSError) as exc:
                 units.append(unplannable_unit(self.name, sequence, exc, self.qualifier, self.params))
         return units
+
+    def _all_interpolated(self, sequence: str) -> bool:
+        if self.source.is_ground_truth:
+            return False
+        try:
+            poses = read_manifest(self.source.path(self.ctx, sequence), "poses")
+        except ManifestError:
+            return False  # the unit reports it
+        kinds = poses.column("pose_kind").to_pylist() if "pose_kind" in poses.column_names else []
+        return bool(kinds) and all(k == "interpolated" for k in kinds)
 
     @property
     def qualifier(self) -> str:

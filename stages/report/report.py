@@ -107,8 +107,12 @@ def sequence_part(inputs: SequenceInputs, label: str, link_base: Path, config: R
     kinds = (poses.column("pose_kind").to_pylist() if "pose_kind" in poses.column_names else [None] * poses.num_rows)
     counts = {k: sum(1 for v in kinds if v == k) for k in ("registered", "interpolated", "bridged")}
     if counts["interpolated"] == poses.num_rows:
-        raise InputError(inputs.poses, f"every one of the {poses.num_rows} {label} poses of {inputs.name} is "
-                         "interpolated: no frame was registered, so there is no trajectory to show")
+        # Not an error of the report: the estimate has no measured pose. Say so, naming the manifest, and
+        # show the sequence as failed with its thumbnails.
+        problem = str(InputError(inputs.poses, f"every one of the {poses.num_rows} {label} poses of {inputs.name} "
+                                 "is interpolated: no frame was registered, so there is no trajectory to show"))
+        logger.warning("report: %s", problem)
+        return _unregistered(inputs, label, config, frames, poses.num_rows, problem)
     quality = read_manifest(inputs.quality, "quality").to_pylist()[0] if _opt(inputs.quality) else None
     evaluation = read_manifest(inputs.evaluation, "evaluations").to_pylist()[0] if _opt(inputs.evaluation) else None
     if evaluation is not None and evaluation.get("ate_se3_cm") is None:
@@ -136,6 +140,20 @@ def sequence_part(inputs: SequenceInputs, label: str, link_base: Path, config: R
     }
     return {"row": row, "html": _section(inputs, label, link_base, config, row, frames, world_from_cam, kinds, signals,
                                          evaluation)}
+
+
+def _unregistered(inputs: SequenceInputs, label: str, config: ReportConfig, frames, posed: int, problem: str) -> dict:  # noqa: ANN001
+    row = {"sequence": inputs.name, "frames": int(frames.num_rows), "posed": posed, "registered": 0,
+           "interpolated": posed, "bridged": 0, "kinds_known": True, "loops": None, "depth_agreement": None,
+           "refinement": None, "runtime_s": None, "verdict": "likely failed",
+           "reason": "every pose is interpolated (no frame registered)", "median_residual_m": None,
+           "ate_se3_cm": None, "rot_err_mean_deg": None, "success": None, "trivial": None}
+    name = html.escape(inputs.name)
+    text = "\n".join([f'<section class="sequence failed" id="seq-{name}">', f"<h2>{name}</h2>",
+                      f'<p class="facts"><span class="badge bad">likely failed</span> '
+                      f'<span class="reason">{html.escape(problem)}</span></p>', _thumbnails(frames, config),
+                      "</section>"])
+    return {"row": row, "html": text}
 
 
 def _section(inputs: SequenceInputs, label: str, base: Path, config: ReportConfig, row: dict, frames, world_from_cam,

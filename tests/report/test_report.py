@@ -175,10 +175,12 @@ def test_bad_input_gets_clear_errors(tmp_path: Path) -> None:
     run, names = build_run(tmp_path / "a", count=2, all_interpolated="scene_01", evaluate=False)
     code, out = cli("report", "--run-dir", run)
     poses = RunLayout(run).poses(LABEL, "scene_01")
-    assert code == 1, out
+    assert code == 0, out  # a fact about the estimate, not a failure of the report
     assert str(poses) in out and "is interpolated" in out
-    page = (run / "report.html").read_text(encoding="utf-8")  # the other sequence is still reported
-    assert 'id="seq-scene_00"' in page and "is interpolated" in page
+    page = (run / "report.html").read_text(encoding="utf-8")
+    assert 'id="seq-scene_00"' in page and str(poses) in page and "is interpolated" in page
+    verdicts = {row[0]: row[1] for row in read_page(run / "report.html").rows}
+    assert verdicts == {"scene_00": "looks ok", "scene_01": "likely failed"}
     code, out = cli("export", "--run-dir", run, "--format", "mesh", "-s", "scene_01")
     assert code == 1 and "scene_01" in out and "interpolated" in out, out
     code, out = cli("export", "--run-dir", run, "--format", "mesh", "--voxel", "0")
