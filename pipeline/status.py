@@ -25,7 +25,12 @@ STYLE = {"done": "green", "stale": "yellow", "failed": "red", "pending": "dim"}
 def _step_for(ctx: RunContext, record: UnitRecord) -> Stage:
     params = record.params
     if record.stage == "export":
-        return ExportStep(ctx, params["format"], PoseSource(params["source"]), Path(params["out"]))
+        return ExportStep(ctx, params["format"], PoseSource(params["source"]), Path(params["out"]),
+                          voxel=(params.get("mesh") or {}).get("voxel_size"))
+    if record.stage == "report":
+        from .steps.report_step import ReportStep
+
+        return ReportStep(ctx, PoseSource(params["label"]), Path(params["out"]))
     if record.stage == "evaluate":
         if params.get("source"):
             return EvaluateStep(ctx, source=PoseSource(params["source"]), label=params["label"])
@@ -105,7 +110,7 @@ def status_table(ctx: RunContext) -> Table:
         sequences |= set(states.get("ingest", {}))
     else:
         sequences = {seq for col in states.values() for seq in col}
-    order = ["ingest", *ESTIMATOR_STAGES, "finetune", "export", "evaluate"]
+    order = ["ingest", *ESTIMATOR_STAGES, "finetune", "export", "evaluate", "report"]
     columns = sorted(states, key=lambda c: (order.index(c.split()[0]) if c.split()[0] in order else 9, c))
     table = Table(title=f"syncpose status: {ctx.layout.root} ({ctx.config.dataset})")
     table.add_column("sequence")
