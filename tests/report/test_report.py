@@ -192,3 +192,18 @@ def test_bad_input_gets_clear_errors(tmp_path: Path) -> None:
         path.unlink()
     code, out = cli("report", "--run-dir", empty / "run")
     assert code == 2 and "manifests/poses" in out and "no estimated poses" in out, out
+
+
+def test_annotate_writes_the_report_as_its_last_step(tmp_path: Path) -> None:
+    run, names = build_run(tmp_path, count=2, evaluate=False)
+    data = tmp_path / "data"
+    code, out = cli("annotate", "--dataset", "folder", "--root", data, "--run-dir", run, "--from", "export",
+                    "--formats", "tum")
+    assert code == 0, out
+    assert "report: 2 written, 0 skipped, 0 failed" in out
+    assert out.index("summary: evaluate") < out.index("summary: report")
+    verdicts = {row[0]: row[1] for row in read_page(run / "report.html").rows}
+    assert verdicts == {names[0]: "looks ok", names[1]: "likely failed"}
+    code, out = cli("annotate", "--dataset", "folder", "--root", data, "--run-dir", run, "--from", "export",
+                    "--until", "evaluate", "--formats", "tum")
+    assert code == 0 and "summary: report" not in out
