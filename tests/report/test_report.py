@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from manifests import read_manifest
+from manifests import read_manifest, to_table
 from pipeline.layout import RunLayout
 from stages.report import frame_signals
 from tests.pipeline.helpers import cli
@@ -134,10 +134,6 @@ def test_frame_signals_see_a_pair_that_disagrees_with_the_poses() -> None:
     n = 8
     mats = np.repeat(np.eye(4)[None], n, axis=0)
     mats[:, 0, 3] = np.arange(n) * 0.1
-    import pyarrow as pa
-
-    from manifests import to_table
-
     rows = pair_rows("s", mats, window=2)
     exact = frame_signals(np.arange(n), mats, to_table("pairs", rows))
     assert exact.pair_count.tolist() == [2, 3, 4, 4, 4, 4, 3, 2]
@@ -153,7 +149,6 @@ def test_frame_signals_see_a_pair_that_disagrees_with_the_poses() -> None:
     assert off.residual_m[0] < 1e-9 and off.residual_m[5] == off.residual_m.max()
     none = frame_signals(np.arange(n), mats, None)
     assert none.pair_count.sum() == 0 and np.isnan(none.residual_m).all()
-    del pa
 
 
 def test_run_without_ground_truth_shows_every_gt_free_part(tmp_path: Path) -> None:
