@@ -7,6 +7,7 @@ the reading of a few JSON files. The page goes to ``<run-dir>/report.html`` unle
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -42,11 +43,20 @@ class ReportStep(Stage):
         self.path: Path | None = None
 
     @property
+    def _elsewhere(self) -> str | None:
+        """A short hash of --out when the page is not the run's own: its parts and records are its own."""
+        if self.out == (self.ctx.layout.root / "report.html").resolve():
+            return None
+        return hashlib.sha256(str(self.out).encode()).hexdigest()[:10]
+
+    @property
     def qualifier(self) -> str:
-        return self.source.label
+        return self.source.label if self._elsewhere is None else f"{self.source.label}-{self._elsewhere}"
 
     def part_path(self, sequence: str) -> Path:
-        return self.ctx.layout.root / "reports" / "html" / self.source.label / f"{sequence}.json"
+        """The cached part; a page written elsewhere (--out) keeps its own parts (its links differ)."""
+        folder = "html" if self._elsewhere is None else f"html-{self._elsewhere}"
+        return self.ctx.layout.root / "reports" / folder / self.source.label / f"{sequence}.json"
 
     def inputs(self, sequence: str) -> SequenceInputs:
         layout, label = self.ctx.layout, self.source.label

@@ -128,6 +128,8 @@ def test_out_writes_elsewhere_and_links_stay_relative(gt_run: tuple[Path, list[s
     assert (out.parent / href).resolve() == (run / "reports" / f"{LABEL}.md").resolve()
     code, text = cli("report", "--run-dir", run, "--out", tmp_path)
     assert code == 2 and "--out is a folder" in text
+    code, text = cli("report", "--run-dir", run)  # the default page's parts were left alone
+    assert code == 0 and "report: 0 written, 3 skipped" in text, text
 
 
 def test_frame_signals_see_a_pair_that_disagrees_with_the_poses() -> None:
