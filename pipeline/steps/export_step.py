@@ -7,7 +7,7 @@ from pathlib import Path
 
 from manifests import ManifestError, read_manifest, read_metadata
 from stages.common import InputError
-from stages.export import ExportFormat, export_sequence
+from stages.export import ExportFormat, MeshConfig, export_sequence
 
 from ..context import RunContext, manifest_fingerprint
 from ..fingerprint import fingerprint
@@ -20,12 +20,23 @@ log = logging.getLogger("syncpose.pipeline")
 class ExportStep(Stage):
     name = "export"
 
-    def __init__(self, ctx: RunContext, fmt: ExportFormat, source: PoseSource, out_dir: Path | None = None) -> None:
+    def __init__(self, ctx: RunContext, fmt: ExportFormat, source: PoseSource, out_dir: Path | None = None,
+                 voxel: float | None = None, skip_unfusable: bool = False) -> None:
+        """``skip_unfusable`` (annotate): a mesh of a sequence whose every pose is interpolated is skipped with
+        a warning instead of failing its unit (asked for explicitly, ``export --format mesh`` fails it)."""
         self.ctx = ctx
         self.fmt = ExportFormat(fmt)
         self.source = source
         self.out_dir = (out_dir or ctx.layout.export_dir(source.label, self.fmt.value)).resolve()
         self.params = {"format": self.fmt.value, "source": source.label, "out": str(self.out_dir)}
+        self.mesh = None
+        if self.fmt is ExportFormat.MESH:  # ValueError naming the voxel size when it is not > 0
+            self.mesh = MeshConfig() if voxel is None else MeshConfig(voxel_size=voxel)
+            self.params["mesh"] = {"voxel_size": self.mesh.voxel_size, "depth_max_m": self.mesh.depth_max_m,
+                                   "max_blocks": self.mesh.max_blocks}
+        if self.fmt is ExportFormat.RERUN:
+            self.params["seed"] = ctx.config.seed
+        self.skip_unfusable = skip_unfusable and self.fmt is ExportFormat.MESH
 
     def prepare(self) -> None:
         """An --out folder outside the run directory gets the leftovers of a killed export removed too."""
@@ -44,11 +55,25 @@ class ExportStep(Stage):
             if not self.source.available(self.ctx, sequence):
                 log.warning("%s: no %s poses; not exported", sequence, self.source.label)
                 continue
+            if self.skip_unfusable and self._all_interpolated(sequence):
+                log.warning("Skipping the mesh of %s: every one of its %s poses is interpolated (%s)", sequence,
+                            self.source.label, self.source.path(self.ctx, sequence))
+                continue
             try:
                 units.append(self._unit(sequence))
             except (ManifestError, InputError, OSError) as exc:
                 units.append(unplannable_unit(self.name, sequence, exc, self.qualifier, self.params))
         return units
+
+    def _all_interpolated(self, sequence: str) -> bool:
+        if self.source.is_ground_truth:
+            return False
+        try:
+            poses = read_manifest(self.source.path(self.ctx, sequence), "poses")
+        except ManifestError:
+            return False  # the unit reports it
+        kinds = poses.column("pose_kind").to_pylist() if "pose_kind" in poses.column_names else []
+        return bool(kinds) and all(k == "interpolated" for k in kinds)
 
     @property
     def qualifier(self) -> str:
@@ -69,7 +94,8 @@ class ExportStep(Stage):
             if not self.source.is_ground_truth:
                 value = read_metadata(self.source.path(self.ctx, sequence)).get("runtime_s")
                 runtime = float(value) if value is not None else None
-            written = export_sequence(self.fmt, frames, poses, self.out_dir, runtime_s=runtime)
+            written = export_sequence(self.fmt, frames, poses, self.out_dir, runtime_s=runtime, mesh=self.mesh,
+                                      seed=self.ctx.config.seed)
             return UnitResult(list(written), f"{poses.num_rows} poses -> {self.fmt.value}")
 
         return Unit(self.name, sequence, fp, work, qualifier=self.qualifier, params=self.params)
