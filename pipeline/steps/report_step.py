@@ -96,7 +96,7 @@ class ReportStep(Stage):
             if not inputs.poses.exists():
                 raise InputError(inputs.poses, f"no {self.source.label} poses for {sequence}")
             part = sequence_part(inputs, self.source.label, self.out.parent, self.conf)
-            atomic_write_json(out, {"fingerprint": fp, **part})
+            atomic_write_json(out, part)  # the unit's fingerprint is in its completion record (it names absolute paths)
             row = part["row"]
             return UnitResult([out], f"{row['verdict']}, {row['posed']} poses")
 

@@ -137,7 +137,7 @@ def fuse_mesh(posed: PosedFrames, keep: np.ndarray, config: MeshConfig) -> Fusio
                        posed.sequence, over_budget, len(indices), config.max_blocks, config.max_bytes / 1e9)
     if fused == 0:  # nothing integrated: Open3D cannot extract from an empty grid
         return FusionResult(o3d.geometry.TriangleMesh(), 0, over_budget, 0)
-    mesh = grid.extract_triangle_mesh(weight_threshold=config.weight_threshold).to_legacy()
+    mesh = canonical_order(grid.extract_triangle_mesh(weight_threshold=config.weight_threshold).to_legacy())
     if mesh.has_vertex_colors():
         colours = np.asarray(mesh.vertex_colors)
         if colours.size:
@@ -145,6 +145,36 @@ def fuse_mesh(posed: PosedFrames, keep: np.ndarray, config: MeshConfig) -> Fusio
                 colours = colours / 255.0
             mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(colours, 0.0, 1.0))
     return FusionResult(mesh, fused, over_budget, int(grid.hashmap().size()))
+
+
+def canonical_order(mesh: object) -> object:
+    """The same mesh with its vertices sorted by position (then colour) and its triangles sorted, each
+    rotated to start at its smallest index (orientation kept).
+
+    Open3D extracts the voxel blocks in hash-map order, which differs between runs (and processes), so
+    without this the same fusion writes a PLY with the same surface in another order; a rerun after a
+    kill must write the same bytes.
+    """
+    import open3d as o3d
+
+    vertices = np.asarray(mesh.vertices)  # [V x 3]
+    triangles = np.asarray(mesh.triangles)  # [T x 3]
+    if len(vertices) == 0:
+        return mesh
+    colours = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.zeros_like(vertices)
+    keys = np.concatenate([vertices, colours], axis=1)
+    order = np.lexsort(keys.T[::-1])  # first column is the primary key
+    rank = np.empty(len(order), np.int64)
+    rank[order] = np.arange(len(order))
+    tri = rank[triangles]
+    shift = np.argmin(tri, axis=1)  # rotate (a, b, c) -> (min, next, next): same orientation
+    rows = np.arange(len(tri))[:, None]
+    tri = tri[rows, (shift[:, None] + np.arange(3)[None]) % 3]
+    tri = tri[np.lexsort(tri.T[::-1])]
+    out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices[order]), o3d.utility.Vector3iVector(tri))
+    if mesh.has_vertex_colors():
+        out.vertex_colors = o3d.utility.Vector3dVector(colours[order])
+    return out
 
 
 def view_axes(world_from_cam: np.ndarray) -> np.ndarray:

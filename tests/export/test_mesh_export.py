@@ -145,3 +145,28 @@ def test_demo_easy_meshes_from_gt_and_estimated_poses_agree_within_1cm(tmp_path:
     estimate = np.asarray(o3d.io.read_triangle_mesh(str(run / "exports" / LABEL / "mesh" / "demo_easy.ply")).vertices)
     assert len(reference) > 100_000 and len(estimate) > 100_000
     assert chamfer_distance(reference, align.apply(estimate)) < 0.01
+
+
+def test_canonical_order_gives_one_byte_order_for_the_same_surface() -> None:
+    """Open3D extracts voxel blocks in hash-map order (it differs between processes): the same surface with
+    its vertices and triangles shuffled (and triangles rotated) comes out identical, orientation kept."""
+    import open3d as o3d
+
+    from stages.export.mesh import canonical_order
+
+    rng = np.random.default_rng(0)
+    mesh = o3d.geometry.TriangleMesh.create_sphere(0.5, 10)
+    mesh.vertex_colors = o3d.utility.Vector3dVector(rng.random((len(mesh.vertices), 3)))
+    perm = rng.permutation(len(mesh.vertices))
+    inverse = np.argsort(perm)
+    shuffled_tris = inverse[np.asarray(mesh.triangles)][rng.permutation(len(mesh.triangles))][:, [1, 2, 0]]
+    shuffled = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(mesh.vertices)[perm]),
+                                         o3d.utility.Vector3iVector(shuffled_tris))
+    shuffled.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_colors)[perm])
+    a, b = canonical_order(mesh), canonical_order(shuffled)
+    assert np.array_equal(np.asarray(a.vertices), np.asarray(b.vertices))
+    assert np.array_equal(np.asarray(a.triangles), np.asarray(b.triangles))
+    assert np.array_equal(np.asarray(a.vertex_colors), np.asarray(b.vertex_colors))
+    a.compute_triangle_normals()
+    mesh.compute_triangle_normals()
+    assert np.allclose(np.sort(np.asarray(a.triangle_normals), 0), np.sort(np.asarray(mesh.triangle_normals), 0))

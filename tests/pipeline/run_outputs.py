@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -28,10 +29,20 @@ def _parquet(path: Path, run_dir: str) -> str:
     return text.replace(run_dir, RUN)
 
 
+def _without_times(value: object) -> object:
+    """A parsed JSON value with every key that holds a measured time dropped (at any depth)."""
+    if isinstance(value, dict):
+        return {k: _without_times(v) for k, v in value.items() if not TIME_FIELDS.search(k)}
+    if isinstance(value, list):
+        return [_without_times(v) for v in value]
+    return value
+
+
 def snapshot(run_dir: Path, folders: tuple[str, ...] = OUTPUT_FOLDERS) -> dict[str, str | bytes]:
     """Relative path -> content of every file below ``folders`` of ``run_dir``.
 
-    Parquet files are compared by schema, metadata and rows (time fields dropped), not bytes; text files with
+    Parquet files are compared by schema, metadata and rows (time fields dropped), not bytes; JSON files by
+    their parsed content with time keys dropped (the report's cached sections carry each unit's runtime); text files with
     the run directory's own path masked (so two run directories at the same depth compare equal);
     runtime files only by existence; anything else byte for byte.
     """
@@ -60,6 +71,8 @@ def snapshot(run_dir: Path, folders: tuple[str, ...] = OUTPUT_FOLDERS) -> dict[s
                     continue
                 for mask in masks:
                     text = text.replace(mask, RUN)
+                if path.suffix == ".json":
+                    text = json.dumps(_without_times(json.loads(text)), sort_keys=True)
                 out[rel] = text
     return out
 

@@ -129,7 +129,8 @@ def test_default_annotate_uses_every_core_and_equals_jobs_1(root: Path, referenc
     run = tmp_path / "run"
     env = {k: v for k, v in os.environ.items() if k not in THREADS}
     done = subprocess.run([sys.executable, "-m", "pipeline.cli", "annotate", "--dataset", "folder", "--root", str(root),
-                           "--run-dir", str(run), "--formats", "tum,colmap"], cwd=REPO, env=dict(env, PYTHONPATH=str(REPO)),
+                           "--run-dir", str(run), "--formats", "tum,colmap", "--no-finetune"], cwd=REPO,
+                          env=dict(env, PYTHONPATH=str(REPO)),
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     _assert_same(run, reference)

@@ -140,8 +140,8 @@ def _start_cluster(workers: int, **worker_args: Any) -> Any:
 def _popen_annotate(root: Path, run: Path, address: str) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(REPO), **THREADS)
     return subprocess.Popen([sys.executable, "-m", "pipeline.cli", "annotate", "--dataset", "folder", "--root", str(root),
-                             "--run-dir", str(run), "--formats", "tum,colmap", "--executor", "ray", "--ray-address",
-                             address], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--run-dir", str(run), "--formats", "tum,colmap", "--no-finetune", "--executor", "ray",
+                             "--ray-address", address], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _check_lost_node_run(root: Path, reference: Any, run: Path, workers: int) -> None:
@@ -205,7 +205,13 @@ def test_a_node_with_another_syncpose_version_is_refused_before_any_unit(root: P
     cluster, nodes = _start_cluster(1, env_vars={"PYTHONPATH": path})
     try:
         run = tmp_path / "run"
-        done = _annotate(root, run, "--executor", "ray", "--ray-address", cluster.address)
+        # The driver starts outside the checkout: Ray puts the driver's working directory first on its workers'
+        # paths, and a checkout with `pip install -e` holds syncpose.egg-info, which would win over the fake.
+        done = subprocess.run([sys.executable, "-m", "pipeline.cli", "annotate", "--dataset", "folder", "--root",
+                               str(root), "--run-dir", str(run), "--formats", "tum,colmap", "--no-finetune",
+                               "--executor", "ray", "--ray-address", cluster.address], cwd=tmp_path,
+                              env=dict(os.environ, PYTHONPATH=str(REPO), **THREADS), capture_output=True, text=True,
+                              timeout=300)
     finally:
         cluster.shutdown()
     assert done.returncode == 2, done.stderr[-3000:]
