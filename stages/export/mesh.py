@@ -74,7 +74,8 @@ class FusionResult:
     blocks: int
 
 
-def _read(path: str, flags: int, what: str) -> np.ndarray:
+def read_image(path: str, flags: int, what: str) -> np.ndarray:
+    """cv2.imread that raises InputError naming the file when it is missing or cannot be decoded."""
     image = cv2.imread(path, flags)
     if image is None:
         problem = "does not exist" if not Path(path).exists() else "cannot be decoded (corrupt or not an image)"
@@ -107,11 +108,11 @@ def fuse_mesh(posed: PosedFrames, keep: np.ndarray, config: MeshConfig) -> Fusio
     fused = over_budget = 0
     indices = np.flatnonzero(keep)
     for k in track(indices, f"{posed.sequence}: fusing mesh", total=len(indices)):
-        depth_raw = _read(posed.depth_path[k], cv2.IMREAD_UNCHANGED, "depth")
+        depth_raw = read_image(posed.depth_path[k], cv2.IMREAD_UNCHANGED, "depth")
         if depth_raw.dtype != np.uint16 or depth_raw.ndim != 2:
             raise InputError(posed.depth_path[k], f"depth image must be 16-bit one-channel, got {depth_raw.dtype} "
                              f"with shape {depth_raw.shape}")
-        colour = _read(posed.rgb_path[k], cv2.IMREAD_COLOR, "colour")[:, :, ::-1]  # BGR -> RGB
+        colour = read_image(posed.rgb_path[k], cv2.IMREAD_COLOR, "colour")[:, :, ::-1]  # BGR -> RGB
         if colour.shape[:2] != depth_raw.shape:
             colour = cv2.resize(colour, (depth_raw.shape[1], depth_raw.shape[0]), interpolation=cv2.INTER_AREA)
         depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_raw)))

@@ -28,6 +28,7 @@ from stages.common import InputError
 from stages.common.progress import track
 
 from .inputs import join_frames_and_poses
+from .mesh import read_image
 from .paths import sequence_dir
 
 logger = logging.getLogger("syncpose.export")
@@ -56,14 +57,6 @@ def require_rerun():  # noqa: ANN201 - returns the rerun module
         raise RerunUnavailable("export --format rerun needs the optional rerun-sdk: pip install 'syncpose[rerun]' "
                                "(or pip install rerun-sdk)") from exc
     return rr
-
-
-def _image(path: str, flags: int, what: str) -> np.ndarray:
-    image = cv2.imread(path, flags)
-    if image is None:
-        problem = "does not exist" if not Path(path).exists() else "cannot be decoded (corrupt or not an image)"
-        raise InputError(path, f"{what} image {problem}")
-    return image
 
 
 def world_points(depth_m: np.ndarray, colour: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray,
@@ -119,7 +112,7 @@ def write_rerun(frames: pa.Table, poses: pa.Table, out_dir: Path, config: RerunC
         measured = {k: n for n, k in enumerate(k for k in range(len(posed)) if kinds[k] != "interpolated")}
         t0 = float(posed.timestamp[0])
         for k in track(range(len(posed)), f"{posed.sequence}: rerun recording", total=len(posed)):
-            colour = _image(posed.rgb_path[k], cv2.IMREAD_COLOR, "colour")
+            colour = read_image(posed.rgb_path[k], cv2.IMREAD_COLOR, "colour")
             h, w = colour.shape[:2]
             scale = min(1.0, config.image_width / w)
             small = cv2.resize(colour, (max(1, round(w * scale)), max(1, round(h * scale))),
@@ -139,7 +132,7 @@ def write_rerun(frames: pa.Table, poses: pa.Table, out_dir: Path, config: RerunC
             rec.log("world/camera/image", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
             rec.log("world/camera/pose_kind", rr.TextLog(str(kinds[k] or "unknown")))
             if k in measured and measured[k] % config.point_stride == 0:
-                raw = _image(posed.depth_path[k], cv2.IMREAD_UNCHANGED, "depth")
+                raw = read_image(posed.depth_path[k], cv2.IMREAD_UNCHANGED, "depth")
                 depth = raw.astype(np.float32) / np.float32(posed.depth_scale[k])
                 if depth.shape != colour.shape[:2]:
                     raise InputError(posed.depth_path[k], f"depth image is {depth.shape[::-1]}, colour {colour.shape[1::-1]}")

@@ -13,7 +13,6 @@ the same thread count). Training stops at ``steps`` or when ``budget_s`` seconds
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 import signal
@@ -31,6 +30,7 @@ from stages.common import InputError
 from stages.common.progress import track
 
 from .keypoint_pairs import Positives
+from .loop import file_sha256
 from .state import TrainStateError, load_state, save_state
 
 log = logging.getLogger("syncpose.train")
@@ -176,14 +176,6 @@ def load_descriptor_checkpoint(path: str | Path) -> tuple[ResidualDescriptor, di
     except (KeyError, RuntimeError, TypeError, ValueError) as exc:
         raise InputError(path, f"keypoint descriptor checkpoint has unusable weights: {exc}") from exc
     return model.eval(), dict(payload.get("meta") or {})
-
-
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def triplet_loss(a: torch.Tensor, p: torch.Tensor, same_place: torch.Tensor, margin: float) -> torch.Tensor:
