@@ -7,7 +7,9 @@ Ray >= 1.5x.
 
 Part 2: one 500-frame 640x480 sequence: the default (the unit alone in the command's process, its features
 extracted in parallel chunks on every core) against ``--jobs 1`` (one core), end to end; target >= 1.4x, the
-ATE unchanged to 0.01 cm (the outputs are in fact identical: the benchmark checks the poses too).
+ATE unchanged to 0.01 cm (the benchmark checks whether the exported poses are identical too). ``--jobs 1`` runs
+on one core (torch and OpenCV on one thread); a third row runs the default with the feature chunks off
+(``SYNCPOSE_UNIT_CPUS=1``), which separates what the chunks gain from what threaded libraries gain.
 
 Part 3 (``--noop N``): what each executor costs per unit on no-op units, start-up measured apart.
 
@@ -33,8 +35,10 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(REPO))
 
-DATASET_CONFIGS = (("default", []), ("--jobs 1", ["--jobs", "1"]), ("--executor ray", ["--executor", "ray"]))
-SINGLE_CONFIGS = (("default (parallel features)", []), ("--jobs 1", ["--jobs", "1"]))
+DATASET_CONFIGS = (("default", [], {}), ("--jobs 1", ["--jobs", "1"], {}), ("--executor ray", ["--executor", "ray"], {}))
+# The middle row isolates the feature chunks: every core for torch and OpenCV, but the frames in one stream.
+SINGLE_CONFIGS = (("default (parallel features)", [], {}), ("default, features unchunked", [], {"SYNCPOSE_UNIT_CPUS": "1"}),
+                  ("--jobs 1", ["--jobs", "1"], {}))
 TARGETS = {"default": 1.7, "--executor ray": 1.5, "default (parallel features)": 1.4}
 
 
@@ -48,8 +52,8 @@ def render(root: Path, sequences: int, frames: int, width: int, height: int, see
     return sequences * frames
 
 
-def annotate(root: Path, run: Path, extra: list[str], frames: int) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(REPO))
+def annotate(root: Path, run: Path, extra: list[str], frames: int, env_extra: dict[str, str] | None = None) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(REPO), **(env_extra or {}))
     start = time.perf_counter()
     done = subprocess.run([sys.executable, "-m", "pipeline.cli", "annotate", "--dataset", "folder", "--root", str(root),
                            "--run-dir", str(run), "--formats", "tum,colmap", *extra],
@@ -58,7 +62,10 @@ def annotate(root: Path, run: Path, extra: list[str], frames: int) -> dict:
     if done.returncode != 0:
         raise SystemExit(f"annotate {' '.join(extra)} failed:\n{done.stderr[-3000:]}")
     records = [json.loads(p.read_text()) for p in (run / "state").rglob("*.json")]
-    return {"wall_s": round(wall, 2), "frames_per_s": round(frames / wall, 3),
+    stage_s: dict[str, float] = {}
+    for record in records:  # unit seconds summed per stage (units of a pool overlap: the sum can pass the wall)
+        stage_s[record["stage"]] = round(stage_s.get(record["stage"], 0.0) + float(record.get("seconds") or 0.0), 2)
+    return {"wall_s": round(wall, 2), "frames_per_s": round(frames / wall, 3), "stage_s": stage_s,
             "units": sum(r["status"] == "done" for r in records),
             "nodes_workers": len({r.get("worker") for r in records}),
             "ate_cm": _ate(run)}
@@ -82,12 +89,12 @@ def _poses(run: Path) -> dict[str, bytes]:
 
 def compare(title: str, root: Path, frames: int, configs: tuple, work: Path) -> dict:
     rows = {}
-    for k, (name, extra) in enumerate(configs):
+    for k, (name, extra, env_extra) in enumerate(configs):
         print(f"  {title}: {name} ...", flush=True)
-        rows[name] = annotate(root, work / f"run{k}", extra, frames)
+        rows[name] = annotate(root, work / f"run{k}", extra, frames, env_extra)
     base = rows["--jobs 1"]["wall_s"]
     reference_ate = rows["--jobs 1"]["ate_cm"]
-    reference_poses = _poses(work / f"run{[n for n, _ in configs].index('--jobs 1')}")
+    reference_poses = _poses(work / f"run{[c[0] for c in configs].index('--jobs 1')}")
     for k, (name, row) in enumerate(rows.items()):
         row["speedup_vs_jobs_1"] = round(base / row["wall_s"], 2)
         diffs = [abs(row["ate_cm"][s] - a) for s, a in reference_ate.items()
@@ -128,6 +135,8 @@ def _table(title: str, rows: dict) -> list[str]:
         change = "-" if row["max_ate_change_cm"] is None else f"{row['max_ate_change_cm']:.6f}"
         lines.append(f"  {name:30s} {row['wall_s']:8.1f} {row['frames_per_s']:9.2f} {row['speedup_vs_jobs_1']:9.2f} "
                      f"{target:>7s} {change:>18s} {str(row['exports_identical']):>13s}")
+    for name, row in rows.items():
+        lines.append(f"    {name}: unit seconds per stage " + ", ".join(f"{k} {v:.1f}" for k, v in row["stage_s"].items()))
     return lines
 
 

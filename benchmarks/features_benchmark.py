@@ -131,6 +131,19 @@ def summarise(results: list[dict]) -> dict:
 ADAPTED_SEED = 71000
 
 
+def _ate_cm(ctx, label: str, sequence: str) -> float:  # noqa: ANN001
+    """SE(3) ATE (cm) of the poses ``label`` of ``sequence`` against the frames' ground truth."""
+    from manifests import column_to_matrices, read_manifest
+    from stages.evaluate.metrics import absolute_trajectory_error
+
+    frames = read_manifest(ctx.layout.frames(sequence), "frames").sort_by("index")
+    gt, has = column_to_matrices(frames.column("gt_world_from_cam"))
+    poses = read_manifest(ctx.layout.poses(label, sequence), "poses").sort_by("frame_index")
+    est, _ = column_to_matrices(poses.column("world_from_cam"))
+    ate, _ = absolute_trajectory_error(gt[has, :3, 3], est[has, :3, 3], with_scale=False)
+    return 100 * ate
+
+
 def run_adapted(name: str, root: Path, kind: str, run_dir: Path, pass1: bool, settings: list[str]) -> list[dict]:
     """Pass 0 + the keypoint finetune unit (+ pass 1) on one dataset; -> per-sequence rows (both descriptors)."""
     import json
@@ -200,7 +213,11 @@ def run_adapted(name: str, root: Path, kind: str, run_dir: Path, pass1: bool, se
         for r in rows:
             q = read_manifest(ctx.layout.quality("rootsift-pass1", r["sequence"]), "quality").to_pylist()[0]
             r["pass1_kept"] = q["poses_from_pass"]
-        print(f"{name}: pass 1 done; poses kept from pass {json.dumps([r.get('pass1_kept') for r in rows[::2]])}")
+            for label in ("rootsift-pass0", "rootsift-pass1"):
+                r[f"ate_{label[-5:]}_cm"] = _ate_cm(ctx, label, r["sequence"])
+        print(f"{name}: pass 1 done; poses kept from pass {json.dumps([r.get('pass1_kept') for r in rows[::2]])}; "
+              f"SE(3) ATE cm pass 0 -> pass 1: " + ", ".join(f"{r['ate_pass0_cm']:.3f} -> {r['ate_pass1_cm']:.3f}"
+                                                            for r in rows[::2]), flush=True)
     return rows
 
 
@@ -232,12 +249,16 @@ def adapted_main(args: argparse.Namespace) -> None:
     header = ("| data | held-aside pairs | features | rotation median (deg) | translation median (cm) | median inliers | "
               "success (< 5 deg, < 10 cm) | accepted | fine-tuning / estimator time |")
     lines = [header, "|" + " --- |" * 9]
+    if args.pass1:
+        pass_lines = ["| data | SE(3) ATE pass 0 (cm) | SE(3) ATE pass 1 (cm) | poses kept from pass |", "|---|---|---|---|"]
+        pass_lines += [f"| {r['data']} | {r['ate_pass0_cm']:.3f} | {r['ate_pass1_cm']:.3f} | {r['pass1_kept']} |"
+                       for r in rows if r["features"] == "rootsift"]
     for r in rows:
         cost = f"{r['finetune_s']:.1f} s / {r['estimator_s']:.1f} s = {100 * r['finetune_s'] / r['estimator_s']:.0f}%"
         lines.append(f"| {r['data']} | {r['pairs']} | {r['features']} | {r['rot_median_deg']:.3f} | {r['trans_median_cm']:.2f} | "
                      f"{r['inliers_median']:.0f} | {100 * r['success']:.0f}% | {100 * r['accepted']:.0f}% | "
                      f"{cost if r['features'] == 'adapted' else ''} |")
-    table = "\n".join(lines)
+    table = "\n".join(lines) + ("\n\n" + "\n".join(pass_lines) if args.pass1 else "")
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "features_adapted.md").write_text(table + "\n")
@@ -317,7 +338,7 @@ def main() -> None:
     for r in rows:
         lines.append(f"| {r['data']} | {r['gap']} | {r['features']} | {r['pairs']} | {r['rot_median_deg']:.2f} | "
                      f"{r['trans_median_cm']:.1f} | {100 * r['success']:.0f}% | {100 * r['accepted']:.0f}% |")
-    table = "\n".join(lines)
+    table = "\n".join(lines) + ("\n\n" + "\n".join(pass_lines) if args.pass1 else "")
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "features.md").write_text(table + "\n")

@@ -8,7 +8,9 @@ be the same surface point). A batch draws its positives from a few frame pairs, 
 from the same two images (hard ones). Step k's batch comes from a generator seeded by (seed, k), and the
 model, optimizer, step, elapsed time and loss history are saved atomically every ``checkpoint_every``
 steps, so a killed run resumes and ends with the same weights as an uninterrupted one (bit for bit at
-the same thread count). Training stops at ``steps`` or when ``budget_s`` seconds of training are spent.
+the same thread count). Training runs a step budget derived from the data (:meth:`KeypointFinetuneConfig.step_budget`),
+so its result does not depend on the machine; ``budget_s`` seconds of training are a cap that only a
+machine much slower than the estimator's own pace reaches (a warning says so: then the result does).
 """
 
 from __future__ import annotations
@@ -49,12 +51,16 @@ class KeypointFinetuneConfig:
     residual MLP. Correspondences: frame pairs ``gaps`` apart (at most ``max_frame_pairs`` per sequence),
     a keypoint of j is a positive of one of i within ``pixel_tol`` px and ``depth_tol`` (relative) depth,
     pairs with fewer than ``min_positives`` are dropped, at most ``max_positives_per_pair`` kept.
-    Training: ``steps`` AdamW steps of ``batch`` positives from ``pairs_per_batch`` frame pairs, triplet
-    ``margin``; bounded by ``budget_s`` seconds, or when None by ``budget_share`` of the pass-0 estimator's
-    run time on the dataset (at least ``min_budget_s``). Model selection: every ``validation_every``-th
-    training frame pair is kept for validation; every ``eval_every`` steps the model is scored by its
+    Training: ``steps_per_frame`` AdamW steps per frame of the dataset (at least ``min_steps``, at most
+    ``steps``) of ``batch`` positives from ``pairs_per_batch`` frame pairs, triplet ``margin``: a budget
+    from the data, so the checkpoint is the same on any machine. Time is a cap on top: ``budget_s`` seconds,
+    or when None ``budget_share`` of the pass-0 estimator's run time on the dataset (at least
+    ``min_budget_s``); it binds only where training runs far slower than the estimator, and says so. Model selection: every ``validation_every``-th
+    training frame pair is kept for validation (at most ``max_validation_pairs``, evenly spread: a score
+    matches every one of them); every ``eval_every`` steps the model is scored by its
     correct ratio-test (``ratio``) mutual matches there, and the best one (the untrained one included:
-    RootSIFT wins ties) is the checkpoint. Held aside: every ``holdout_every``-th frame;
+    RootSIFT wins ties, and against any model that gains less than ``min_validation_gain`` over it) is the
+    checkpoint. Held aside: every ``holdout_every``-th frame;
     up to ``holdout_pairs`` pairs of them ``holdout_gaps`` apart are registered with and without the model.
     """
 
@@ -67,6 +73,8 @@ class KeypointFinetuneConfig:
     min_positives: int = 15
     max_positives_per_pair: int = 256
     steps: int = 600
+    steps_per_frame: float = 2.0
+    min_steps: int = 100
     batch: int = 512
     pairs_per_batch: int = 4
     lr: float = 3e-3
@@ -77,10 +85,12 @@ class KeypointFinetuneConfig:
     negative_radius_m: float = 0.05
     checkpoint_every: int = 100
     validation_every: int = 6
+    max_validation_pairs: int = 48
+    min_validation_gain: float = 0.03
     eval_every: int = 50
     ratio: float = 0.85
     budget_s: float | None = None
-    budget_share: float = 0.06  # of training; positives and the held-aside check come on top
+    budget_share: float = 0.15  # a cap on training; positives and the held-aside check come on top
     min_budget_s: float = 5.0
     holdout_every: int = 4
     holdout_gaps: tuple[int, ...] = (8, 12, 16)
@@ -92,12 +102,20 @@ class KeypointFinetuneConfig:
         self.holdout_gaps = tuple(int(g) for g in self.holdout_gaps)
         if self.steps < 1 or self.batch < 2 or self.pairs_per_batch < 1 or self.hidden < 1:
             raise ValueError("keypoint_finetune needs steps >= 1, batch >= 2, pairs_per_batch >= 1 and hidden >= 1")
+        if self.max_validation_pairs < 1:
+            raise ValueError("keypoint_finetune.max_validation_pairs must be >= 1")
+        if self.steps_per_frame <= 0 or self.min_steps < 1:
+            raise ValueError("keypoint_finetune needs steps_per_frame > 0 and min_steps >= 1")
         if not 0.0 < self.budget_share <= 1.0:
             raise ValueError(f"keypoint_finetune.budget_share must be in (0, 1], got {self.budget_share}")
         if self.checkpoint_every < 1:
             raise ValueError("keypoint_finetune.checkpoint_every must be >= 1")
         if self.loss not in ("triplet", "infonce"):
             raise ValueError(f"keypoint_finetune.loss must be 'triplet' or 'infonce', got {self.loss!r}")
+
+    def step_budget(self, frames: int) -> int:
+        """Training steps for a dataset of ``frames`` frames: ``steps_per_frame`` each, within [min_steps, steps]."""
+        return int(min(self.steps, max(self.min_steps, round(self.steps_per_frame * frames))))
 
     def identity(self) -> dict[str, Any]:
         """What a resumed run must share with the run it continues (not the budget or the bookkeeping)."""
@@ -280,8 +298,10 @@ class DescriptorTrainResult:
 
 def train_descriptor(descriptors: np.ndarray, positives: Positives, out_dir: Path, config: KeypointFinetuneConfig,
                      seed: int, budget_s: float, heldout: Positives | None = None, run_fingerprint: str = "",
-                     meta: dict[str, Any] | None = None, validation: Positives | None = None) -> DescriptorTrainResult:
-    """Train the residual descriptor on ``positives`` (rows of ``descriptors`` [K x D]); writes
+                     meta: dict[str, Any] | None = None, validation: Positives | None = None,
+                     steps: int | None = None) -> DescriptorTrainResult:
+    """Train the residual descriptor on ``positives`` (rows of ``descriptors`` [K x D]) for ``steps`` steps
+    (default ``config.steps``), ``budget_s`` seconds at most; writes
     ``out_dir/checkpoint.pt`` (the model) and resumes from ``out_dir/state.pt`` when it belongs to this run
     (same ``run_fingerprint``); a state of another run, or an unreadable one, is logged and started over.
     With ``validation`` positives (with ``ranges``), the best-scoring model (:func:`matching_score`) is kept."""
@@ -293,14 +313,15 @@ def train_descriptor(descriptors: np.ndarray, positives: Positives, out_dir: Pat
         torch.set_num_threads(config.threads)
     try:
         return _train(descriptors, positives, out_dir, config, seed, budget_s, heldout, run_fingerprint, meta,
-                      validation if validation is not None and len(validation) and validation.ranges is not None else None)
+                      validation if validation is not None and len(validation) and validation.ranges is not None else None,
+                      config.steps if steps is None else int(steps))
     finally:
         torch.set_num_threads(threads_before)
 
 
 def _train(descriptors: np.ndarray, positives: Positives, out_dir: Path, config: KeypointFinetuneConfig, seed: int,
            budget_s: float, heldout: Positives | None, run_fingerprint: str, meta: dict[str, Any] | None,
-           validation: Positives | None) -> DescriptorTrainResult:
+           validation: Positives | None, max_steps: int) -> DescriptorTrainResult:
     state_path, ckpt_path = out_dir / "state.pt", out_dir / "checkpoint.pt"
     model = seeded_model(seed, descriptors.shape[1], config.hidden)
     heldout_before = evaluation_loss(model, descriptors, heldout, config) if heldout is not None else None
@@ -340,7 +361,7 @@ def _train(descriptors: np.ndarray, positives: Positives, out_dir: Path, config:
     stopped = False
     if len(positives) >= 2:
         model.train()
-        for _ in track(range(step, config.steps), "finetune descriptor"):
+        for _ in track(range(step, max_steps), "finetune descriptor"):
             if elapsed >= budget_s:
                 stopped = True
                 break
@@ -362,13 +383,20 @@ def _train(descriptors: np.ndarray, positives: Positives, out_dir: Path, config:
             if step % config.checkpoint_every == 0:
                 save()
         if stopped:
-            log.info("descriptor training stopped by its budget of %.1f s at step %d of %d", budget_s, step,
-                     config.steps)
+            log.warning("descriptor training reached its time cap of %.1f s at step %d of its %d: this machine "
+                        "trains slowly for its estimator's pace, and the checkpoint now depends on its speed "
+                        "(raise keypoint_finetune.budget_s for one that does not)", budget_s, step, max_steps)
         if step % config.eval_every:
             validate()  # the last model, when it was not scored at its step
     else:
         log.warning("fewer than two geometric positives: the descriptor stays RootSIFT")
     save()
+    if validation is not None and best["step"] != 0 and best["score"] < (1 + config.min_validation_gain) * score_rootsift:
+        log.info("validation: the model of step %d matched %d correctly against RootSIFT's %d, a gain under %.0f%%: "
+                 "keeping RootSIFT (pass 1 would cost a whole estimator pass for it)", best["step"], best["score"],
+                 score_rootsift, 100 * config.min_validation_gain)
+        best = {"step": 0, "score": score_rootsift,
+                "model": seeded_model(seed, descriptors.shape[1], config.hidden).state_dict()}
     if validation is not None:
         model.load_state_dict(best["model"])
         log.info("validation: %d correct matches with RootSIFT, %d with the model of step %d (kept)",

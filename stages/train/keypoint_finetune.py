@@ -134,6 +134,18 @@ def held_aside_pairs(seq: SequenceInput, config: KeypointFinetuneConfig) -> np.n
     return holdout_pairs(usable, config.holdout_every, config.holdout_gaps, config.holdout_pairs)
 
 
+def validation_pairs(count: int, every: int, most: int) -> np.ndarray:
+    """[count] bool: the training frame pairs that choose among the models (never the held-aside ones):
+    every ``every``-th (none when ``every`` < 2), at most ``most`` of them, evenly spread (each model score
+    matches every one of them, so its cost stays bounded on a large dataset); the others train."""
+    chosen = np.flatnonzero(np.arange(count) % max(every, 1) == max(every, 1) - 1) if every >= 2 else np.zeros(0, int)
+    if len(chosen) > most:
+        chosen = chosen[np.round(np.linspace(0, len(chosen) - 1, most)).astype(int)]
+    mask = np.zeros(count, dtype=bool)
+    mask[chosen] = True
+    return mask
+
+
 def finetune_keypoints(sequences: list[SequenceInput], out_dir: Path, config: KeypointFinetuneConfig,
                        registration: RegistrationConfig, seed: int, budget_s: float, run_fingerprint: str,
                        meta: dict | None = None) -> FinetuneOutcome:
@@ -156,15 +168,13 @@ def finetune_keypoints(sequences: list[SequenceInput], out_dir: Path, config: Ke
         base += len(seq.store.descriptors)
     stacked = RowStack(descriptors)
     everything = Positives.concat(train_parts, offsets)
-    # Every validation_every-th training frame pair chooses among the models (never the held-aside pairs).
-    is_val = (np.arange(len(everything.frame_pairs)) % max(config.validation_every, 1)) == max(config.validation_every, 1) - 1
-    if config.validation_every < 2 or is_val.sum() == 0:
-        is_val[:] = False
+    is_val = validation_pairs(len(everything.frame_pairs), config.validation_every, config.max_validation_pairs)
     positives, validation = everything.select_pairs(~is_val), everything.select_pairs(is_val)
     heldout = Positives.concat(held_parts, offsets)
+    steps = config.step_budget(sum(int(seq.store.num_frames) for seq in sequences))
     result = train_descriptor(stacked, positives, out_dir, config, seed, budget_s, heldout=heldout,
                               run_fingerprint=run_fingerprint, meta=meta,
-                              validation=validation if len(validation) else None)
+                              validation=validation if len(validation) else None, steps=steps)
     model, _ = load_descriptor_checkpoint(result.checkpoint)  # what pass 1 will load, not the in-memory copy
     rows = []
     for seq, held in zip(sequences, held_parts):

@@ -141,8 +141,11 @@ def subprocess_reference(dataset: Path, tmp_path_factory: pytest.TempPathFactory
     return _comparable(manifest_tables(run))
 
 
-# Units count across stages: ingest 1-5, features 6-10, match 11-15, sync 16-20, refine 21-25.
-@pytest.mark.parametrize("fault", ["before-work@6", "after-work@14", "after-record@18", "before-work@22"])
+# Units count across stages: ingest 1-5, features 6-10, match 11-15, sync 16-20, refine 21-25. Two crash
+# points in `make test` (a features unit before its work, a sync unit after its record); the other two
+# (match after its work, refine before its work) with `make test-slow`.
+@pytest.mark.parametrize("fault", ["before-work@6", pytest.param("after-work@14", marks=pytest.mark.slow),
+                                   "after-record@18", pytest.param("before-work@22", marks=pytest.mark.slow)])
 def test_kill_in_an_estimator_stage_then_rerun_equals_a_clean_run(subprocess_reference: dict[str, pa.Table],
                                                                    dataset: Path, tmp_path: Path, fault: str) -> None:
     reference = subprocess_reference

@@ -14,7 +14,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pyarrow as pa
@@ -112,16 +112,6 @@ def _cmdline(pid: int) -> str:
     return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
 
 
-def test_jobs_2_equals_sequential_and_worker_logs_reach_the_run_log(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001
-    run = tmp_path / "run"
-    done = _annotate(root, run, "--jobs", "2")
-    assert done.returncode == 0, done.stderr[-3000:]
-    _assert_same(run, reference)
-    log_text = "".join(p.read_text() for p in (run / "logs").glob("*.log"))
-    assert "executor: local process pool, 2 jobs" in log_text
-    assert "[features/rootsift-pass0/easy_a @ " in log_text  # a worker's own log line, tagged with the unit
-
-
 def test_default_annotate_uses_every_core_and_equals_jobs_1(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001
     """No --jobs and no thread settings in the environment: two sequences on a pool of min(cores, 2) workers
     (the pool gives each one BLAS/OpenMP thread), the same bytes as --jobs 1; the records say which worker
@@ -141,13 +131,18 @@ def test_default_annotate_uses_every_core_and_equals_jobs_1(root: Path, referenc
         assert len({r["worker"] for r in records}) >= 2  # units ran in more than one process
 
 
-def test_a_pool_worker_killed_mid_unit_is_retried(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001
+def test_jobs_2_with_a_worker_killed_mid_unit_equals_sequential(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001
+    """--jobs 2: the killed worker's unit is retried, the result is a sequential run's, and the workers' own
+    log lines reach the run log tagged with their unit."""
     run = tmp_path / "run"
     with _KillOnce(lambda pid: _comm(pid) == "sp-unit") as killer:  # pool workers name themselves while busy
         done = _annotate(root, run, "--jobs", "2")
     assert killer.killed is not None, "no pool worker was seen running a unit"
     assert done.returncode == 0, done.stderr[-3000:]
     _assert_same(run, reference)
+    log_text = "".join(p.read_text() for p in (run / "logs").glob("*.log"))
+    assert "executor: local process pool, 2 jobs" in log_text
+    assert "[features/rootsift-pass0/easy_a @ " in log_text  # a worker's own log line, tagged with the unit
 
 
 def test_pool_driver_killed_mid_run_leaves_no_worker_and_the_rerun_finishes(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001
@@ -197,17 +192,42 @@ def test_ray_equals_local_when_a_worker_is_killed_mid_unit(root: Path, reference
     assert "started a local Ray instance: CPU 2" in done.stderr
 
 
+@pytest.fixture(scope="module")
+def ray_head() -> Iterator[str]:
+    """A Ray head node with 2 CPUs that several runs join (--ray-address): one start-up for all of them. Its
+    raylet (and so its workers) inherits this checkout's code and one BLAS/OpenMP thread."""
+    from ray.cluster_utils import Cluster
+
+    saved = {k: os.environ.get(k) for k in ("PYTHONPATH", "RAY_ENABLE_UV_RUN_RUNTIME_ENV", *THREADS)}
+    os.environ.update(THREADS, RAY_ENABLE_UV_RUN_RUNTIME_ENV="0",
+                      PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+    try:
+        cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 2, "include_dashboard": False})
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+    try:
+        yield cluster.address
+    finally:
+        cluster.shutdown()
+
+
 @needs_ray
-def test_ray_driver_killed_mid_run_then_rerun_skips_finished_units(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001
+def test_ray_driver_killed_mid_run_then_rerun_skips_finished_units(root: Path, reference, ray_head: str,  # noqa: ANN001
+                                                                  tmp_path: Path) -> None:
     run = tmp_path / "run"
+    ray = ("--executor", "ray", "--ray-address", ray_head)
     # after-work@5: four units recorded (ingest 2, then the first two estimator units to come back: the
     # stages are chained per sequence, so which ones depends on the workers), the fifth returned but not recorded.
-    killed = _annotate(root, run, "--executor", "ray", "--jobs", "2", env={"SYNCPOSE_FAULT": "after-work@5"})
+    killed = _annotate(root, run, *ray, env={"SYNCPOSE_FAULT": "after-work@5"})
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
     done = sorted(r["unit"] for r in map(json.loads, (p.read_text() for p in (run / "state").rglob("*.json")))
                   if r["status"] == "done")
     assert len(done) == 4 and {"ingest/easy_a", "ingest/easy_b"} <= set(done), done
-    resumed = _annotate(root, run, "--executor", "ray", "--jobs", "2")
+    resumed = _annotate(root, run, *ray)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     for unit in done:
         assert f"Skipping {unit}: nothing changed" in resumed.stderr

@@ -51,21 +51,32 @@ def _tree_bytes(folder: Path) -> dict[str, bytes]:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
+def _export_and_evaluate(data: Path, run: Path, kill: str | None = None) -> None:
+    assert _annotate(data, run).returncode == 1  # seq_b stays bad: the others go on
+    export = ["export", "--run-dir", run, "--format", "colmap", "--source", "gt"]
+    evaluate = ["evaluate", "--run-dir", run, "--source", "gt"]
+    if kill:
+        assert cli_subprocess(*export, env={"SYNCPOSE_FAULT": kill}).returncode == -signal.SIGKILL
+        assert cli_subprocess(*evaluate, env={"SYNCPOSE_FAULT": kill}).returncode == -signal.SIGKILL
+    assert cli_subprocess(*export).returncode == 0
+    assert cli_subprocess(*evaluate).returncode == 0
+
+
+@pytest.fixture(scope="module")
+def clean_export(reference: tuple[Path, dict], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One uninterrupted ingest + export + evaluate, compared with each killed one (same depth of folders)."""
+    run = tmp_path_factory.mktemp("export_clean") / "run"
+    _export_and_evaluate(reference[0], run)
+    return run
+
+
 @pytest.mark.parametrize("fault", ["after-work@1", "before-finish@1"])
-def test_kill_during_export_and_evaluate_then_rerun(reference: tuple[Path, dict], tmp_path: Path, fault: str) -> None:
+def test_kill_during_export_and_evaluate_then_rerun(reference: tuple[Path, dict], clean_export: Path, tmp_path: Path,
+                                                    fault: str) -> None:
     data, _ = reference
-    runs = {}
-    for name, kill in (("clean", None), ("killed", fault)):
-        run = tmp_path / name
-        assert _annotate(data, run).returncode == 1  # seq_b stays bad: the others go on
-        export = ["export", "--run-dir", run, "--format", "colmap", "--source", "gt"]
-        evaluate = ["evaluate", "--run-dir", run, "--source", "gt"]
-        if kill:
-            assert cli_subprocess(*export, env={"SYNCPOSE_FAULT": kill}).returncode == -signal.SIGKILL
-            assert cli_subprocess(*evaluate, env={"SYNCPOSE_FAULT": kill}).returncode == -signal.SIGKILL
-        assert cli_subprocess(*export).returncode == 0
-        assert cli_subprocess(*evaluate).returncode == 0
-        runs[name] = run
+    killed_run = tmp_path / "run"
+    _export_and_evaluate(data, killed_run, fault)
+    runs = {"clean": clean_export, "killed": killed_run}
     assert _tree_bytes(runs["killed"] / "exports") == _tree_bytes(runs["clean"] / "exports")
     clean, killed = manifest_tables(runs["clean"]), manifest_tables(runs["killed"])
     assert sorted(clean) == sorted(killed)

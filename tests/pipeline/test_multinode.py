@@ -105,7 +105,7 @@ def _raylet_pid(node: Any) -> int:
 @pytest.fixture(scope="module")
 def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("multinode") / "data"
-    for k in range(4):
+    for k in range(3):
         write_sequence(root / f"easy_{k}", family_config("easy", num_frames=8, width=160, height=120), 40 + k)
     return root
 

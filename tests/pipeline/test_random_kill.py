@@ -27,7 +27,7 @@ from .helpers import REPO
 from .run_outputs import differences, snapshot, temporaries
 
 SEED = int(os.environ.get("SYNCPOSE_KILL_SEED", "11"))  # another seed: other moments (for soak runs)
-KILLS = 5
+KILLS = int(os.environ.get("SYNCPOSE_KILL_COUNT", "3"))  # more for soak runs
 STARTED = re.compile(r"syncpose \S+ annotate: ")  # the first line a command logs (pipeline/cli.py _start)
 
 

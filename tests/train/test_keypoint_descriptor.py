@@ -149,3 +149,21 @@ def test_row_stack_addresses_several_stores_as_one() -> None:
     np.testing.assert_array_equal(stack[rows], whole[rows].astype(np.float32))
     np.testing.assert_array_equal(stack[3:6], whole[3:6])
     assert len(stack) == 8 and stack.shape == (8, 4)
+
+
+def test_the_step_budget_comes_from_the_number_of_frames() -> None:
+    from stages.train.keypoint_descriptor import KeypointFinetuneConfig
+
+    config = KeypointFinetuneConfig()  # 2 steps per frame, within [100, 600]
+    assert [config.step_budget(n) for n in (10, 140, 1000)] == [100, 280, 600]
+    with pytest.raises(ValueError, match="steps_per_frame"):
+        KeypointFinetuneConfig(steps_per_frame=0)
+
+
+def test_validation_pairs_are_every_kth_and_bounded() -> None:
+    from stages.train.keypoint_finetune import validation_pairs
+
+    assert np.flatnonzero(validation_pairs(20, 6, 48)).tolist() == [5, 11, 17]
+    big = validation_pairs(2400, 6, 48)
+    assert big.sum() == 48 and big[5] and big[2399 - (2399 - 5) % 6]  # first and last of the every-6th pairs
+    assert not validation_pairs(20, 1, 48).any()

@@ -32,7 +32,7 @@ from .keypoint_finetune_run import finetune_again
 
 SETTINGS = ("--set", "keypoint_finetune.holdout_gaps=[4]", "--set", "keypoint_finetune.budget_s=1000",
             "--set", "keypoint_finetune.steps=20", "--set", "keypoint_finetune.checkpoint_every=5",
-            "--set", "keypoint_finetune.batch=128")
+            "--set", "keypoint_finetune.batch=128", "--set", "keypoint_finetune.min_validation_gain=0")
 
 
 @pytest.fixture(scope="module")
