@@ -72,7 +72,7 @@ class KeypointFinetuneConfig:
     depth_tol: float = 0.03
     min_positives: int = 15
     max_positives_per_pair: int = 256
-    steps: int = 600
+    steps: int = 400
     steps_per_frame: float = 2.0
     min_steps: int = 100
     batch: int = 512
@@ -90,7 +90,7 @@ class KeypointFinetuneConfig:
     eval_every: int = 50
     ratio: float = 0.85
     budget_s: float | None = None
-    budget_share: float = 0.15  # a cap on training; positives and the held-aside check come on top
+    budget_share: float = 0.25  # a cap on training; positives and the held-aside check come on top
     min_budget_s: float = 5.0
     holdout_every: int = 4
     holdout_gaps: tuple[int, ...] = (8, 12, 16)
