@@ -198,17 +198,12 @@ def ray_head() -> Iterator[str]:
     raylet (and so its workers) inherits this checkout's code and one BLAS/OpenMP thread."""
     from ray.cluster_utils import Cluster
 
-    saved = {k: os.environ.get(k) for k in ("PYTHONPATH", "RAY_ENABLE_UV_RUN_RUNTIME_ENV", *THREADS)}
-    os.environ.update(THREADS, RAY_ENABLE_UV_RUN_RUNTIME_ENV="0",
-                      PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
-    try:
+    with pytest.MonkeyPatch.context() as env:  # only while the head starts: later runs set their own
+        for key, value in THREADS.items():
+            env.setenv(key, value)
+        env.setenv("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
+        env.setenv("PYTHONPATH", os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
         cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 2, "include_dashboard": False})
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
     try:
         yield cluster.address
     finally:
