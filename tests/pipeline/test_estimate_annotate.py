@@ -53,13 +53,33 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
+def _comparable(tables: dict[str, pa.Table]) -> dict[str, pa.Table]:
+    """Drop what legitimately differs between two runs: run times and the absolute store folder."""
+    out = {}
+    for name, table in tables.items():
+        drop = [c for c in ("runtime_s", "store", "trajectory") if c in table.column_names]
+        out[name] = table.drop_columns(drop)
+    return out
+
+
+def _annotate_args(dataset: Path, run: Path) -> tuple:
+    return ("annotate", "--dataset", "folder", "--root", dataset, "--run-dir", run, "--formats", "tum,colmap",
+            "--no-finetune")
+
+
 @pytest.fixture(scope="module")
-def annotated(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+def clean_run(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, dict[str, pa.Table]]:
+    """One uninterrupted run in a process of its own, like the killed ones (same thread settings, so the
+    same floating-point results to the last bit): its folder, its log and its comparable manifests."""
     run = tmp_path_factory.mktemp("estimate_run") / "run"
-    code, out = cli("annotate", "--dataset", "folder", "--root", dataset, "--run-dir", run, "--formats", "tum,colmap",
-                    "--no-finetune")
-    assert code == 0, out
-    return run, out
+    result = cli_subprocess(*_annotate_args(dataset, run), timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    return run, result.stdout + result.stderr, _comparable(manifest_tables(run))
+
+
+@pytest.fixture(scope="module")
+def annotated(clean_run: tuple[Path, str, dict[str, pa.Table]]) -> tuple[Path, str]:
+    return clean_run[0], clean_run[1]
 
 
 def _quality(run: Path, sequence: str) -> dict:
@@ -117,35 +137,17 @@ def test_a_corrupt_features_file_fails_only_its_sequence(annotated: tuple[Path, 
     assert store.exists()
 
 
-def _comparable(tables: dict[str, pa.Table]) -> dict[str, pa.Table]:
-    """Drop what legitimately differs between two runs: run times and the absolute store folder."""
-    out = {}
-    for name, table in tables.items():
-        drop = [c for c in ("runtime_s", "store", "trajectory") if c in table.column_names]
-        out[name] = table.drop_columns(drop)
-    return out
-
-
-def _annotate_args(dataset: Path, run: Path) -> tuple:
-    return ("annotate", "--dataset", "folder", "--root", dataset, "--run-dir", run, "--formats", "tum,colmap",
-            "--no-finetune")
-
-
 @pytest.fixture(scope="module")
-def subprocess_reference(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, pa.Table]:
-    """An uninterrupted run in a process of its own, like the killed ones (same thread settings, so the
-    same floating-point results to the last bit)."""
-    run = tmp_path_factory.mktemp("estimate_reference") / "run"
-    result = cli_subprocess(*_annotate_args(dataset, run), timeout=600)
-    assert result.returncode == 0, result.stderr[-2000:]
-    return _comparable(manifest_tables(run))
+def subprocess_reference(clean_run: tuple[Path, str, dict[str, pa.Table]]) -> dict[str, pa.Table]:
+    return clean_run[2]
 
 
-# Units count across stages: ingest 1-5, features 6-10, match 11-15, sync 16-20, refine 21-25. Two crash
-# points in `make test` (a features unit before its work, a sync unit after its record); the other two
-# (match after its work, refine before its work) with `make test-slow`.
+# Units count across stages: ingest 1-5, features 6-10, match 11-15, sync 16-20, refine 21-25. One crash
+# point in `make test` (a features unit before its work; test_random_kill lands kills anywhere else); the
+# other three (match after its work, sync after its record, refine before its work) with `make test-slow`.
 @pytest.mark.parametrize("fault", ["before-work@6", pytest.param("after-work@14", marks=pytest.mark.slow),
-                                   "after-record@18", pytest.param("before-work@22", marks=pytest.mark.slow)])
+                                   pytest.param("after-record@18", marks=pytest.mark.slow),
+                                   pytest.param("before-work@22", marks=pytest.mark.slow)])
 def test_kill_in_an_estimator_stage_then_rerun_equals_a_clean_run(subprocess_reference: dict[str, pa.Table],
                                                                    dataset: Path, tmp_path: Path, fault: str) -> None:
     reference = subprocess_reference

@@ -70,7 +70,9 @@ def clean_export(reference: tuple[Path, dict], tmp_path_factory: pytest.TempPath
     return run
 
 
-@pytest.mark.parametrize("fault", ["after-work@1", "before-finish@1"])
+# After a unit's work in `make test`; before the command finishes (its units all recorded) with
+# `make test-slow` (the ingest kills above cover that point for the shared runner code).
+@pytest.mark.parametrize("fault", ["after-work@1", pytest.param("before-finish@1", marks=pytest.mark.slow)])
 def test_kill_during_export_and_evaluate_then_rerun(reference: tuple[Path, dict], clean_export: Path, tmp_path: Path,
                                                     fault: str) -> None:
     data, _ = reference

@@ -118,13 +118,17 @@ def reference(root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[dic
     return _comparable(manifest_tables(run)), _exports(run)
 
 
+def _cluster_environment(patch: pytest.MonkeyPatch) -> None:
+    """Raylets (and so their workers) inherit this process's environment: this checkout's code, one thread."""
+    patch.setenv("PYTHONPATH", os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+    for key, value in THREADS.items():
+        patch.setenv(key, value)
+    patch.setenv("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
+
+
 @pytest.fixture
 def cluster_env(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
-    """Raylets (and so their workers) inherit this process's environment: this checkout's code, one thread."""
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
-    for key, value in THREADS.items():
-        monkeypatch.setenv(key, value)
-    monkeypatch.setenv("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
+    _cluster_environment(monkeypatch)
     yield
 
 
@@ -194,29 +198,41 @@ def test_three_nodes_one_removed_mid_run_equals_sequential(root: Path, reference
     _check_lost_node_run(root, reference, tmp_path / "run", workers=2)
 
 
-def test_a_node_with_another_syncpose_version_is_refused_before_any_unit(root: Path, cluster_env, tmp_path: Path) -> None:  # noqa: ANN001
-    """A worker node whose Python finds syncpose 9.9.9 (a dist-info first on its path: what another install
-    looks like to it) makes the run stop at start-up with the node and both versions named; no unit ran."""
-    fake = tmp_path / "other_install"
+@pytest.fixture(scope="module")
+def refusing_cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, list[Any]]]:
+    """A head and one worker node whose Python finds syncpose 9.9.9 (a dist-info first on its path: what
+    another install looks like to it), shared by the two start-up refusal tests (one cluster start, not two)."""
+    fake = tmp_path_factory.mktemp("other_install")
     info = fake / "syncpose-9.9.9.dist-info"
     info.mkdir(parents=True)
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: syncpose\nVersion: 9.9.9\n")
-    path = os.pathsep.join([str(fake), os.environ["PYTHONPATH"]])
-    cluster, nodes = _start_cluster(1, env_vars={"PYTHONPATH": path})
-    try:
-        run = tmp_path / "run"
-        # The driver starts outside the checkout: Ray puts the driver's working directory first on its workers'
-        # paths, and a checkout with `pip install -e` holds syncpose.egg-info, which would win over the fake.
-        done = subprocess.run([sys.executable, "-m", "pipeline.cli", "annotate", "--dataset", "folder", "--root",
-                               str(root), "--run-dir", str(run), "--formats", "tum,colmap", "--no-finetune",
-                               "--executor", "ray", "--ray-address", cluster.address], cwd=tmp_path,
-                              env=dict(os.environ, PYTHONPATH=str(REPO), **THREADS), capture_output=True, text=True,
-                              timeout=300)
-    finally:
-        cluster.shutdown()
+    with pytest.MonkeyPatch.context() as patch:
+        _cluster_environment(patch)
+        path = os.pathsep.join([str(fake), os.environ["PYTHONPATH"]])
+        cluster, nodes = _start_cluster(1, env_vars={"PYTHONPATH": path})
+        try:
+            yield cluster, nodes
+        finally:
+            cluster.shutdown()
+
+
+def test_a_node_with_another_syncpose_version_is_refused_before_any_unit(root: Path, refusing_cluster,  # noqa: ANN001
+                                                                         tmp_path: Path) -> None:
+    """The worker node's other syncpose makes the run stop at start-up with the node and both versions
+    named; no unit ran."""
+    cluster, nodes = refusing_cluster
+    run = tmp_path / "run"
+    # The driver starts outside the checkout: Ray puts the driver's working directory first on its workers'
+    # paths, and a checkout with `pip install -e` holds syncpose.egg-info, which would win over the fake.
+    done = subprocess.run([sys.executable, "-m", "pipeline.cli", "annotate", "--dataset", "folder", "--root",
+                           str(root), "--run-dir", str(run), "--formats", "tum,colmap", "--no-finetune",
+                           "--executor", "ray", "--ray-address", cluster.address], cwd=tmp_path,
+                          env=dict(os.environ, PYTHONPATH=str(REPO), **THREADS), capture_output=True, text=True,
+                          timeout=300)
     assert done.returncode == 2, done.stderr[-3000:]
     assert f"node {nodes[0].node_id}" in done.stderr
     assert "syncpose 9.9.9 is installed there, the driver runs" in done.stderr
+    assert f"node {cluster.head_node.node_id}" not in done.stderr  # the head has this checkout
     assert not _records(run), "a unit ran before the check"
 
 
@@ -227,27 +243,26 @@ def _private_mounts_work() -> bool:
         return False
 
 
-def test_nodes_without_the_dataset_path_are_refused_before_any_unit(root: Path, cluster_env, tmp_path: Path) -> None:  # noqa: ANN001
+def test_nodes_without_the_dataset_path_are_refused_before_any_unit(root: Path, refusing_cluster,  # noqa: ANN001
+                                                                   tmp_path: Path) -> None:
     """The driver sees the dataset on a mount of its own (a private mount namespace: a tmpfs only it sees,
     as when the dataset sits on a disk of the driver's machine and not on the shared filesystem); the nodes
-    do not: the run stops at start-up naming the nodes and the path; no unit ran."""
+    do not: the run stops at start-up naming every node and the path; no unit ran. (The worker node of this
+    cluster also has another syncpose: every difference is listed, so the path is named for it too.)"""
     if not _private_mounts_work():
         pytest.skip("needs `unshare --mount` (root or CAP_SYS_ADMIN) to give the driver a mount the nodes lack")
     mount = tmp_path / "driver_only"
     mount.mkdir()
     private_root = mount / "data"
     run = tmp_path / "run"
-    cluster, nodes = _start_cluster(1)
+    cluster, nodes = refusing_cluster
     node_ids = [cluster.head_node.node_id, *(n.node_id for n in nodes)]
-    try:
-        command = (f"mount -t tmpfs syncpose-test {mount} && cp -r {root} {private_root} && exec {sys.executable} -m "
-                   f"pipeline.cli annotate --dataset folder --root {private_root} --run-dir {run} --formats tum "
-                   f"--executor ray --ray-address {cluster.address}")
-        done = subprocess.run(["unshare", "--mount", "--propagation", "private", "sh", "-c", command], cwd=REPO,
-                              env=dict(os.environ, PYTHONPATH=str(REPO), **THREADS), capture_output=True, text=True,
-                              timeout=300)
-    finally:
-        cluster.shutdown()
+    command = (f"mount -t tmpfs syncpose-test {mount} && cp -r {root} {private_root} && exec {sys.executable} -m "
+               f"pipeline.cli annotate --dataset folder --root {private_root} --run-dir {run} --formats tum "
+               f"--executor ray --ray-address {cluster.address}")
+    done = subprocess.run(["unshare", "--mount", "--propagation", "private", "sh", "-c", command], cwd=REPO,
+                          env=dict(os.environ, PYTHONPATH=str(REPO), **THREADS), capture_output=True, text=True,
+                          timeout=300)
     assert done.returncode == 2, done.stderr[-3000:]
     for node_id in node_ids:
         assert f"node {node_id}" in done.stderr
