@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import logging
-from enum import Enum
 from pathlib import Path
 
 import pyarrow as pa
 
 from .colmap import write_colmap
+from .config import ExportFormat  # defined there (no pycolmap); re-exported
 from .inputs import join_frames_and_poses
 from .mesh import MeshConfig, write_mesh
 from .nerfstudio import write_nerfstudio
@@ -16,17 +16,6 @@ from .scannet import write_scannet
 from .tum import write_tum
 
 logger = logging.getLogger("syncpose.export")
-
-
-class ExportFormat(str, Enum):
-    """Export formats; the layout each writes under ``out_dir`` is in :func:`export_sequence`."""
-
-    TUM = "tum"
-    COLMAP = "colmap"
-    NERFSTUDIO = "nerfstudio"
-    SCANNET = "scannet"
-    MESH = "mesh"
-    RERUN = "rerun"
 
 
 def export_sequence(

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+#: ``FeatureConfig.checkpoint`` value asking for the seeded random initialisation.
+RANDOM_INIT = "random"
+
 
 @dataclass
 class FeatureConfig:

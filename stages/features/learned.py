@@ -13,7 +13,7 @@ from stages.common import InputError
 from stages.common.rgbd import Camera, sample_depth
 from syncmatch import OUTPUT_STRIDE, BackboneConfig, CheckpointError, ResNetBackbone, load_checkpoint
 
-from .config import FeatureConfig
+from .config import RANDOM_INIT, FeatureConfig  # RANDOM_INIT: defined there (no torch); re-exported
 
 log = logging.getLogger("syncpose.features")
 
@@ -27,10 +27,6 @@ def pick_device(name: str) -> torch.device:
 
 #: The checkpoint shipped in the repository (trained self-supervised on synthetic sequences; README "Training").
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "syncmatch_synth_v1.pt"
-#: ``FeatureConfig.checkpoint`` value asking for the seeded random initialisation.
-RANDOM_INIT = "random"
-
-
 def resolve_checkpoint(checkpoint: str | None) -> Path | None:
     """The checkpoint file a ``FeatureConfig.checkpoint`` value means; None = seeded random initialisation.
 

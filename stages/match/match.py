@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -15,17 +14,10 @@ from stages.common.registration import PairRegistration, RegistrationConfig, pai
 from stages.common.progress import track
 
 from .candidates import CandidateConfig, candidate_pairs
+from .config import MatchStageConfig  # defined there (no torch); re-exported with the configs it holds
 from .geometric import GeometricConfig, second_chance
 
 log = logging.getLogger("syncpose.match")
-
-
-@dataclass
-class MatchStageConfig:
-    candidates: CandidateConfig = field(default_factory=CandidateConfig)
-    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
-    geometric: GeometricConfig = field(default_factory=GeometricConfig)
-    chunk_pairs: int = 256  # pairs per progress step
 
 
 def match_sequence(features: pa.Table, matches_path: Path, pass_: int, config: MatchStageConfig, seed: int = 0,

@@ -58,45 +58,13 @@ from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.spatial.transform import Rotation
 
+from .config import LOSSES, SOLVERS, BundleConfig  # defined there so that reading them imports no scipy; re-exported
 from .tracks import Tracks
 
 logger = logging.getLogger("syncpose.refine")
 
-LOSSES = ("linear", "huber", "soft_l1", "cauchy")
-SOLVERS = ("lm", "scipy")
 MIN_POINT_DEPTH_M = 0.05  # an observation whose initial point lies closer (or behind) is dropped
 DEPTH_CLAMP_M = 1e-3  # projections clamp z here during iterations so a step cannot divide by zero
-
-
-@dataclass(frozen=True)
-class BundleConfig:
-    """Settings of :func:`bundle_adjust` (see the module docstring for the model)."""
-
-    window: int = 40  # frames optimised together
-    overlap: int = 10  # frames shared with the previous window (held fixed there as the gauge)
-    pixel_sigma: float = 1.0  # reprojection noise, px
-    depth_sigma_base_m: float = 0.005
-    depth_sigma_quadratic: float = 0.003  # sigma_z = base + quadratic * z^2 (z in m, sigma in m)
-    loss: str = "huber"  # robust loss on the normalised residual blocks: one of LOSSES
-    loss_scale: float = 2.0  # residual norm (in sigmas) where the robust loss starts to bend
-    max_iterations: int = 20  # LM iterations per window (scipy: residual evaluations)
-    min_track_length: int = 2  # observations a track needs inside a window to take part
-    solver: str = "lm"  # one of SOLVERS
-    function_tolerance: float = 1e-6  # stop when an accepted step lowers the cost by less than this fraction
-
-    def __post_init__(self) -> None:
-        if self.window < 2:
-            raise ValueError(f"window must be >= 2 frames, got {self.window}")
-        if not 0 <= self.overlap < self.window:
-            raise ValueError(f"overlap must be in [0, window), got {self.overlap} with window {self.window}")
-        if self.pixel_sigma <= 0 or self.depth_sigma_base_m <= 0 or self.depth_sigma_quadratic < 0:
-            raise ValueError("pixel_sigma and depth_sigma_base_m must be > 0, depth_sigma_quadratic >= 0")
-        if self.loss not in LOSSES:
-            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
-        if self.solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
-        if self.loss_scale <= 0 or self.max_iterations < 1 or self.min_track_length < 2:
-            raise ValueError("loss_scale must be > 0, max_iterations >= 1, min_track_length >= 2")
 
 
 @dataclass

@@ -68,7 +68,6 @@ from stages.common.progress import track as progress_bar
 
 from .bundle import (
     MIN_POINT_DEPTH_M,
-    BundleConfig,
     _block_diag_sparse,
     _fixed_mask,
     _initial_points,
@@ -78,61 +77,13 @@ from .bundle import (
     _sum_blocks,
     _track_filter,
 )
+from .config import BundleConfig, JointConfig  # BundleConfig: re-exported, as before
 from .tracks import Tracks
 
 logger = logging.getLogger("syncpose.refine")
 
 NUM_CALIBRATION = 8  # rotation vector (3), translation (3) of colour_from_depth, log depth scale, time offset
 CALIBRATION_NAMES = ("rx", "ry", "rz", "tx", "ty", "tz", "log_scale", "time_offset")
-
-
-@dataclass
-class JointConfig:
-    """Settings of :func:`joint_adjust` (see the module docstring for the model and the weights)."""
-
-    # windows, noise model and robust loss; the refine stage passes its own bundle settings here
-    bundle: BundleConfig = field(default_factory=lambda: BundleConfig(window=200, overlap=50, loss="cauchy"))
-    dense_weight: float = 1.0
-    dense_points_per_edge: float = 100.0  # an edge direction weighs at most this many independent points
-    dense_samples: int = 300  # depth pixels sampled per frame (regular grid over the valid ones)
-    dense_loss_scale: float = 2.0  # in sigmas
-    depth_decimation: int = 2  # depth maps are kept at 1/decimation resolution for the association
-    normal_radius: int = 2  # normals from a (2r+1)^2 box-smoothed depth map, differences over +-r pixels
-    max_association_m: float = 0.08
-    max_normal_angle_deg: float = 30.0
-    min_depth_m: float = 0.2
-    max_depth_m: float = 5.0
-    # The rigid colour_from_depth offset: off by default. Only rotation between frames about varied axes makes it
-    # observable (between close frames the depth cameras move almost as the colour cameras do); on the TUM
-    # sample (registered depth) it came out at an implausible 45 mm / 2.4 deg. See docs/refinement.md.
-    estimate_offset: bool = False
-    estimate_scale: bool = False  # not observable on its own (module docstring); off: s stays at 1
-    estimate_time_offset: bool = True
-    calibration_sigma_deg: float = 1.0  # priors: D's rotation, translation, log scale, time offset
-    calibration_sigma_m: float = 0.02
-    calibration_sigma_scale: float = 0.02
-    calibration_sigma_s: float = 0.02
-    max_iterations: int = 5  # it starts from the sparse bundle adjustment's poses: most of the gain comes early
-    function_tolerance: float = 1e-5
-    max_edges_per_frame: int = 4  # dense edges per frame, nearest in time first (the work stays linear)
-
-    def __post_init__(self) -> None:
-        if self.dense_weight < 0 or self.dense_points_per_edge <= 0 or self.dense_samples < 10:
-            raise ValueError("dense_weight must be >= 0, dense_points_per_edge > 0, dense_samples >= 10")
-        if self.depth_decimation < 1 or self.max_association_m <= 0 or self.max_iterations < 1:
-            raise ValueError("depth_decimation >= 1, max_association_m > 0 and max_iterations >= 1 are needed")
-        if min(self.calibration_sigma_deg, self.calibration_sigma_m, self.calibration_sigma_scale,
-               self.calibration_sigma_s) <= 0:
-            raise ValueError("calibration prior sigmas must be > 0")
-
-    def prior_sigmas(self) -> np.ndarray:
-        """[8] prior sigma per calibration parameter; a parameter not estimated gets a tiny sigma (held)."""
-        held = 1e-9
-        rot = np.radians(self.calibration_sigma_deg) if self.estimate_offset else held
-        trans = self.calibration_sigma_m if self.estimate_offset else held
-        scale = self.calibration_sigma_scale if self.estimate_scale else held
-        dt = self.calibration_sigma_s if self.estimate_time_offset else held
-        return np.array([rot] * 3 + [trans] * 3 + [scale, dt])
 
 
 @dataclass

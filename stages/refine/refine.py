@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -22,50 +22,13 @@ from stages.common.poses import interpolate_missing
 from stages.common.rgbd import Camera, load_depth
 
 from .bundle import BundleConfig, bundle_adjust
+from .config import RefineConfig  # defined there (no scipy); re-exported
 from .consistency import pair_residuals
 from .holdout import holdout_error, holdout_triangulation_error, split_holdout
 from .joint import Calibration, JointConfig, dense_frame, depth_trajectory, joint_adjust, undistort_depth
 from .tracks import build_tracks
 
 log = logging.getLogger("syncpose.refine")
-
-
-@dataclass
-class RefineConfig:
-    """method: ``bundle`` or ``none``; holdout_fraction of the tracks scores the result; min_gain: the
-    relative drop of the held-aside error needed to keep the refined poses; check: ``pixels`` (held
-    tracks triangulated from their pixels only: independent of the depth's errors), ``depth`` (held
-    observations lifted with their depth and reprojected) or ``both`` (both must drop).
-
-    Defaults chosen on the misregistered-depth synthetic family and the real TUM sample together (see
-    the README): windows of 200 frames (40-frame windows held too many frames fixed and lost accuracy on
-    both), a Cauchy loss, and the two-sided check, which rejects the refinement on the synthetic family
-    (where it hurt) and keeps it on the real sample (where it helped)."""
-
-    method: str = "bundle"
-    bundle: BundleConfig = field(default_factory=lambda: BundleConfig(window=200, overlap=50, loss="cauchy"))
-    holdout_fraction: float = 0.15
-    min_gain: float = 0.02
-    check: str = "both"
-    max_step_change_m: float = 0.05  # between consecutive registered frames: the refinement may change the
-    max_step_change_ratio: float = 0.5  # relative translation by at most this (+ this share of the step)
-    max_step_change_deg: float = 5.0  # and the relative rotation by at most this
-    seed: int = 0
-    # The dense joint refinement (stages.refine.joint) as a third candidate; kept only when it passes the
-    # step guard, does not raise the depth-free held-aside error by more than joint_pixel_tolerance (relative)
-    # and lowers the dense depth residual of the kept candidate by joint_min_gain, consistently over frame
-    # pairs (paired t statistic <= -joint_min_t).
-    joint_enabled: bool = True
-    joint: JointConfig = field(default_factory=JointConfig)
-    joint_pixel_tolerance: float = 0.05
-    joint_min_gain: float = 0.05  # fast_motion: a 3% drop came with +18% ATE; TUM: 19% with -5% (docs/refinement.md)
-    joint_min_t: float = 2.0
-
-    def __post_init__(self) -> None:
-        if self.method not in ("bundle", "none"):
-            raise ValueError(f"refine method must be 'bundle' or 'none', got {self.method!r}")
-        if self.check not in ("pixels", "depth", "both"):
-            raise ValueError(f"refine check must be 'pixels', 'depth' or 'both', got {self.check!r}")
 
 
 @dataclass

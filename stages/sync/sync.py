@@ -14,7 +14,7 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -24,49 +24,9 @@ from stages.common.poses import interpolate_missing
 from stages.common.registration import PairRegistration, RegistrationConfig, register_pairs
 import syncmatch
 
+from .config import SyncStageConfig  # defined there (no torch); re-exported
+
 log = logging.getLogger("syncpose.sync")
-
-
-@dataclass
-class SyncStageConfig:
-    """Settings of the sync stage; ``gart_schedule`` lists lambda (per metre) per GART step, () disables."""
-
-    rotation_scale_deg: float = 2.0
-    translation_scale_m: float = 0.05
-    max_iterations: int = 10
-    drop_factor: float = 4.0
-    # Pairs at most this many frames apart are trusted first (checked on short cycles); longer ones must
-    # agree with them. Frames are in time order; all-pairs sequences would otherwise trust pairs half a
-    # sequence apart, where repeated structure (identical walls) gives consistent wrong registrations.
-    short_span: int | None = 4
-    # Longer pairs are used only when they agree with the solution of the short ones this well (generous:
-    # it catches registrations of the wrong place, not drift).
-    long_max_rotation_deg: float = 10.0
-    long_max_translation_m: float = 0.3
-    gart_schedule: tuple[float, ...] = (10.0,)
-    loop_per_frame: int = 1
-    loop_min_gap: int = 30
-    loop_max_distance_m: float = 0.75
-    loop_max_angle_deg: float = 35.0
-    loop_min_frames: int = 101  # pose-based loops only for sequences longer than this (shorter: all pairs)
-    min_overlap: float = 0.2  # GART and pose loops only match pairs the poses say overlap at least this much
-    # How a separately solved component is placed across its bridge: "constant_velocity" continues the
-    # registered neighbour's last step over the gap (at most bridge_velocity_frames frames), "identity"
-    # puts the bridge frame where its neighbour is.
-    bridge_step: str = "constant_velocity"
-    bridge_velocity_frames: int = 10
-    min_pairs: int = 2  # the k of the quality share "frames with >= k accepted pairs"
-
-    def __post_init__(self) -> None:
-        self.gart_schedule = tuple(float(v) for v in self.gart_schedule)
-        if self.bridge_step not in syncmatch.BRIDGE_STEPS:
-            raise ValueError(f"sync: bridge_step must be one of {syncmatch.BRIDGE_STEPS}, got {self.bridge_step!r}")
-        if self.bridge_velocity_frames < 0:
-            raise ValueError(f"sync: bridge_velocity_frames must be >= 0, got {self.bridge_velocity_frames}")
-
-    def robust(self) -> syncmatch.RobustSyncConfig:
-        return syncmatch.RobustSyncConfig(rotation_scale_deg=self.rotation_scale_deg, translation_scale_m=self.translation_scale_m,
-                                max_iterations=self.max_iterations, drop_factor=self.drop_factor)
 
 
 @dataclass

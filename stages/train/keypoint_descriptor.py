@@ -19,7 +19,7 @@ import logging
 import os
 import signal
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +31,7 @@ from manifests import atomic_open
 from stages.common import InputError
 from stages.common.progress import track
 
+from .config import KeypointFinetuneConfig  # defined there (no torch); re-exported
 from .keypoint_pairs import Positives
 from .loop import file_sha256
 from .state import TrainStateError, load_state, save_state
@@ -41,86 +42,6 @@ CHECKPOINT_FORMAT = "syncpose.keypoint_descriptor"
 CHECKPOINT_VERSION = 1
 #: ``SYNCPOSE_TRAIN_FAULT=<n>``: SIGKILL right after the update of step n (the resume tests).
 FAULT_ENV = "SYNCPOSE_TRAIN_FAULT"
-
-
-@dataclass
-class KeypointFinetuneConfig:
-    """The keypoint path's finetune stage (``estimate.keypoint_finetune``).
-
-    enabled: run it (``--no-finetune`` turns it off for one command). Model: ``hidden`` units of the
-    residual MLP. Correspondences: frame pairs ``gaps`` apart (at most ``max_frame_pairs`` per sequence),
-    a keypoint of j is a positive of one of i within ``pixel_tol`` px and ``depth_tol`` (relative) depth,
-    pairs with fewer than ``min_positives`` are dropped, at most ``max_positives_per_pair`` kept.
-    Training: ``steps_per_frame`` AdamW steps per frame of the dataset (at least ``min_steps``, at most
-    ``steps``) of ``batch`` positives from ``pairs_per_batch`` frame pairs, triplet ``margin``: a budget
-    from the data, so the checkpoint is the same on any machine. Time is a cap on top: ``budget_s`` seconds,
-    or when None ``budget_share`` of the pass-0 estimator's run time on the dataset (at least
-    ``min_budget_s``); it binds only where training runs far slower than the estimator, and says so. Model selection: every ``validation_every``-th
-    training frame pair is kept for validation (at most ``max_validation_pairs``, evenly spread: a score
-    matches every one of them); every ``eval_every`` steps the model is scored by its
-    correct ratio-test (``ratio``) mutual matches there, and the best one (the untrained one included:
-    RootSIFT wins ties, and against any model that gains less than ``min_validation_gain`` over it) is the
-    checkpoint. Held aside: every ``holdout_every``-th frame;
-    up to ``holdout_pairs`` pairs of them ``holdout_gaps`` apart are registered with and without the model.
-    """
-
-    enabled: bool = True
-    hidden: int = 256
-    gaps: tuple[int, ...] = (1, 2, 3, 5, 8, 12, 16, 24)
-    max_frame_pairs: int = 400
-    pixel_tol: float = 2.5
-    depth_tol: float = 0.03
-    min_positives: int = 15
-    max_positives_per_pair: int = 256
-    steps: int = 400
-    steps_per_frame: float = 2.0
-    min_steps: int = 100
-    batch: int = 512
-    pairs_per_batch: int = 4
-    lr: float = 3e-3
-    weight_decay: float = 1e-4
-    margin: float = 1.0
-    loss: str = "infonce"  # or "triplet" (HardNet-style; it collapsed to loss = margin in a 48-frame run)
-    temperature: float = 0.05
-    negative_radius_m: float = 0.05
-    checkpoint_every: int = 100
-    validation_every: int = 6
-    max_validation_pairs: int = 48
-    min_validation_gain: float = 0.03
-    eval_every: int = 50
-    ratio: float = 0.85
-    budget_s: float | None = None
-    budget_share: float = 0.25  # a cap on training; positives and the held-aside check come on top
-    min_budget_s: float = 5.0
-    holdout_every: int = 4
-    holdout_gaps: tuple[int, ...] = (8, 12, 16)
-    holdout_pairs: int = 24
-    threads: int | None = 1  # a tiny model: more threads only add synchronisation cost
-
-    def __post_init__(self) -> None:
-        self.gaps = tuple(int(g) for g in self.gaps)
-        self.holdout_gaps = tuple(int(g) for g in self.holdout_gaps)
-        if self.steps < 1 or self.batch < 2 or self.pairs_per_batch < 1 or self.hidden < 1:
-            raise ValueError("keypoint_finetune needs steps >= 1, batch >= 2, pairs_per_batch >= 1 and hidden >= 1")
-        if self.max_validation_pairs < 1:
-            raise ValueError("keypoint_finetune.max_validation_pairs must be >= 1")
-        if self.steps_per_frame <= 0 or self.min_steps < 1:
-            raise ValueError("keypoint_finetune needs steps_per_frame > 0 and min_steps >= 1")
-        if not 0.0 < self.budget_share <= 1.0:
-            raise ValueError(f"keypoint_finetune.budget_share must be in (0, 1], got {self.budget_share}")
-        if self.checkpoint_every < 1:
-            raise ValueError("keypoint_finetune.checkpoint_every must be >= 1")
-        if self.loss not in ("triplet", "infonce"):
-            raise ValueError(f"keypoint_finetune.loss must be 'triplet' or 'infonce', got {self.loss!r}")
-
-    def step_budget(self, frames: int) -> int:
-        """Training steps for a dataset of ``frames`` frames: ``steps_per_frame`` each, within [min_steps, steps]."""
-        return int(min(self.steps, max(self.min_steps, round(self.steps_per_frame * frames))))
-
-    def identity(self) -> dict[str, Any]:
-        """What a resumed run must share with the run it continues (not the budget or the bookkeeping)."""
-        skip = {"enabled", "checkpoint_every", "budget_s", "budget_share", "min_budget_s", "threads", "holdout_pairs"}
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items() if k not in skip}
 
 
 class ResidualDescriptor(torch.nn.Module):

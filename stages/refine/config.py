@@ -1,0 +1,129 @@
+"""Settings of the refine stage (bundle adjustment, the dense joint refinement, the stage's choice), in a
+module of their own so that reading or building them does not import scipy."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+LOSSES = ("linear", "huber", "soft_l1", "cauchy")
+SOLVERS = ("lm", "scipy")
+
+
+@dataclass(frozen=True)
+class BundleConfig:
+    """Settings of :func:`bundle_adjust` (see the module docstring for the model)."""
+
+    window: int = 40  # frames optimised together
+    overlap: int = 10  # frames shared with the previous window (held fixed there as the gauge)
+    pixel_sigma: float = 1.0  # reprojection noise, px
+    depth_sigma_base_m: float = 0.005
+    depth_sigma_quadratic: float = 0.003  # sigma_z = base + quadratic * z^2 (z in m, sigma in m)
+    loss: str = "huber"  # robust loss on the normalised residual blocks: one of LOSSES
+    loss_scale: float = 2.0  # residual norm (in sigmas) where the robust loss starts to bend
+    max_iterations: int = 20  # LM iterations per window (scipy: residual evaluations)
+    min_track_length: int = 2  # observations a track needs inside a window to take part
+    solver: str = "lm"  # one of SOLVERS
+    function_tolerance: float = 1e-6  # stop when an accepted step lowers the cost by less than this fraction
+
+    def __post_init__(self) -> None:
+        if self.window < 2:
+            raise ValueError(f"window must be >= 2 frames, got {self.window}")
+        if not 0 <= self.overlap < self.window:
+            raise ValueError(f"overlap must be in [0, window), got {self.overlap} with window {self.window}")
+        if self.pixel_sigma <= 0 or self.depth_sigma_base_m <= 0 or self.depth_sigma_quadratic < 0:
+            raise ValueError("pixel_sigma and depth_sigma_base_m must be > 0, depth_sigma_quadratic >= 0")
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
+        if self.loss_scale <= 0 or self.max_iterations < 1 or self.min_track_length < 2:
+            raise ValueError("loss_scale must be > 0, max_iterations >= 1, min_track_length >= 2")
+
+
+@dataclass
+class JointConfig:
+    """Settings of :func:`joint_adjust` (see the module docstring for the model and the weights)."""
+
+    # windows, noise model and robust loss; the refine stage passes its own bundle settings here
+    bundle: BundleConfig = field(default_factory=lambda: BundleConfig(window=200, overlap=50, loss="cauchy"))
+    dense_weight: float = 1.0
+    dense_points_per_edge: float = 100.0  # an edge direction weighs at most this many independent points
+    dense_samples: int = 300  # depth pixels sampled per frame (regular grid over the valid ones)
+    dense_loss_scale: float = 2.0  # in sigmas
+    depth_decimation: int = 2  # depth maps are kept at 1/decimation resolution for the association
+    normal_radius: int = 2  # normals from a (2r+1)^2 box-smoothed depth map, differences over +-r pixels
+    max_association_m: float = 0.08
+    max_normal_angle_deg: float = 30.0
+    min_depth_m: float = 0.2
+    max_depth_m: float = 5.0
+    # The rigid colour_from_depth offset: off by default. Only rotation between frames about varied axes makes it
+    # observable (between close frames the depth cameras move almost as the colour cameras do); on the TUM
+    # sample (registered depth) it came out at an implausible 45 mm / 2.4 deg. See docs/refinement.md.
+    estimate_offset: bool = False
+    estimate_scale: bool = False  # not observable on its own (module docstring); off: s stays at 1
+    estimate_time_offset: bool = True
+    calibration_sigma_deg: float = 1.0  # priors: D's rotation, translation, log scale, time offset
+    calibration_sigma_m: float = 0.02
+    calibration_sigma_scale: float = 0.02
+    calibration_sigma_s: float = 0.02
+    max_iterations: int = 5  # it starts from the sparse bundle adjustment's poses: most of the gain comes early
+    function_tolerance: float = 1e-5
+    max_edges_per_frame: int = 4  # dense edges per frame, nearest in time first (the work stays linear)
+
+    def __post_init__(self) -> None:
+        if self.dense_weight < 0 or self.dense_points_per_edge <= 0 or self.dense_samples < 10:
+            raise ValueError("dense_weight must be >= 0, dense_points_per_edge > 0, dense_samples >= 10")
+        if self.depth_decimation < 1 or self.max_association_m <= 0 or self.max_iterations < 1:
+            raise ValueError("depth_decimation >= 1, max_association_m > 0 and max_iterations >= 1 are needed")
+        if min(self.calibration_sigma_deg, self.calibration_sigma_m, self.calibration_sigma_scale,
+               self.calibration_sigma_s) <= 0:
+            raise ValueError("calibration prior sigmas must be > 0")
+
+    def prior_sigmas(self) -> np.ndarray:
+        """[8] prior sigma per calibration parameter; a parameter not estimated gets a tiny sigma (held)."""
+        held = 1e-9
+        rot = np.radians(self.calibration_sigma_deg) if self.estimate_offset else held
+        trans = self.calibration_sigma_m if self.estimate_offset else held
+        scale = self.calibration_sigma_scale if self.estimate_scale else held
+        dt = self.calibration_sigma_s if self.estimate_time_offset else held
+        return np.array([rot] * 3 + [trans] * 3 + [scale, dt])
+
+
+@dataclass
+class RefineConfig:
+    """method: ``bundle`` or ``none``; holdout_fraction of the tracks scores the result; min_gain: the
+    relative drop of the held-aside error needed to keep the refined poses; check: ``pixels`` (held
+    tracks triangulated from their pixels only: independent of the depth's errors), ``depth`` (held
+    observations lifted with their depth and reprojected) or ``both`` (both must drop).
+
+    Defaults chosen on the misregistered-depth synthetic family and the real TUM sample together (see
+    the README): windows of 200 frames (40-frame windows held too many frames fixed and lost accuracy on
+    both), a Cauchy loss, and the two-sided check, which rejects the refinement on the synthetic family
+    (where it hurt) and keeps it on the real sample (where it helped)."""
+
+    method: str = "bundle"
+    bundle: BundleConfig = field(default_factory=lambda: BundleConfig(window=200, overlap=50, loss="cauchy"))
+    holdout_fraction: float = 0.15
+    min_gain: float = 0.02
+    check: str = "both"
+    max_step_change_m: float = 0.05  # between consecutive registered frames: the refinement may change the
+    max_step_change_ratio: float = 0.5  # relative translation by at most this (+ this share of the step)
+    max_step_change_deg: float = 5.0  # and the relative rotation by at most this
+    seed: int = 0
+    # The dense joint refinement (stages.refine.joint) as a third candidate; kept only when it passes the
+    # step guard, does not raise the depth-free held-aside error by more than joint_pixel_tolerance (relative)
+    # and lowers the dense depth residual of the kept candidate by joint_min_gain, consistently over frame
+    # pairs (paired t statistic <= -joint_min_t).
+    joint_enabled: bool = True
+    joint: JointConfig = field(default_factory=JointConfig)
+    joint_pixel_tolerance: float = 0.05
+    joint_min_gain: float = 0.05  # fast_motion: a 3% drop came with +18% ATE; TUM: 19% with -5% (docs/refinement.md)
+    joint_min_t: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.method not in ("bundle", "none"):
+            raise ValueError(f"refine method must be 'bundle' or 'none', got {self.method!r}")
+        if self.check not in ("pixels", "depth", "both"):
+            raise ValueError(f"refine check must be 'pixels', 'depth' or 'both', got {self.check!r}")
