@@ -17,7 +17,7 @@ from manifests import ManifestError, read_manifest
 from manifests.io import storage_error
 from stages.common import InputError
 from stages.export import ExportFormat
-from stages.features.learned import RANDOM_INIT
+from stages.features.config import RANDOM_INIT
 from stages.ingest import DownloadConfig, DownloadError, download_eth3d
 
 from . import __version__

@@ -23,7 +23,7 @@ from stages.ingest import DownloadConfig, IngestConfig
 from stages.match import MatchStageConfig
 from stages.refine.pass_choice import PassChoiceConfig
 from stages.refine.quality import QualityConfig
-from stages.refine.refine import RefineConfig
+from stages.refine.config import RefineConfig
 from stages.sync import SyncStageConfig
 from stages.train import FinetuneConfig, KeypointFinetuneConfig
 

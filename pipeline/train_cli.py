@@ -15,7 +15,6 @@ import typer
 
 from manifests import ManifestError, read_manifest, write_manifest
 from stages.common import InputError
-from syncmatch import CheckpointError
 
 from .config import DatasetName, RunConfig
 from .context import RunContext
@@ -76,6 +75,7 @@ def train_command(
 ) -> None:
     """Train the SyncMatch backbone self-supervised (no pose labels) on a dataset's RGB-D video; resumable."""
     from stages.train import TrainConfig, TrainStateError, export_half, train
+    from syncmatch import CheckpointError
 
     if out.exists() and not out.is_dir():
         raise _exit(f"{out}: --out is a file; pass a folder")

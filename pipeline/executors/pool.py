@@ -33,6 +33,12 @@ if TYPE_CHECKING:
 
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+#: What the forkserver imports once, so that every worker forked from it starts with it: the steps, and the
+#: stage code their units run (torch, syncmatch, scipy, pycolmap), which the steps import only inside the
+#: units' work so that the driver does not.
+PRELOAD = ("pipeline.executors.worker", "pipeline.steps", "pipeline.steps.estimate_steps",
+           "stages.features.extract", "stages.match.match", "stages.sync.sync", "stages.refine.refine",
+           "stages.refine.pass_choice", "stages.export.export")
 
 
 def _start_forkserver(threads: int) -> None:
@@ -87,7 +93,7 @@ class ProcessPool(Executor):
     def _get_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
             context = multiprocessing.get_context("forkserver")
-            context.set_forkserver_preload(["pipeline.executors.worker", "pipeline.steps", "pipeline.steps.estimate_steps"])
+            context.set_forkserver_preload(list(PRELOAD))
             _start_forkserver(self.cpu_budget)
             self._pool = ProcessPoolExecutor(self.jobs, mp_context=context, initializer=init_pool_worker,
                                              initargs=(os.getpid(), self.cpu_budget))

@@ -13,7 +13,7 @@ import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -21,18 +21,18 @@ from manifests import column_to_matrices, read_manifest, read_metadata, write_ma
 from stages.common.feature_store import FeatureStore
 from stages.common.match_store import read_matches, write_matches
 from stages.common.poses import orthonormalize, pose_rows
-from stages.common.registration import PairRegistration, pair_rows
-from stages.features import extract_sequence
-from stages.match import match_sequence
-from stages.refine.consistency import depth_agreement
-from stages.refine.pass_choice import choose_pass
-from stages.refine.refine import RefineOutcome, refine_sequence
-from stages.sync import synchronize_sequence
 
 from ..context import RunContext, manifest_fingerprint
 from ..fingerprint import files_fingerprint, fingerprint
 from ..runner import Resources, Stage, Unit, UnitResult, unplannable_unit
 from ..state import FAILED, StateStore
+
+if TYPE_CHECKING:
+    from stages.common.registration import PairRegistration
+    from stages.refine.refine import RefineOutcome
+
+# The stage code (torch, syncmatch, scipy) is imported by the units' work, in the process that runs them:
+# the driver only plans. The pool's forkserver preloads it (pipeline.executors.pool.PRELOAD).
 
 log = logging.getLogger("syncpose.pipeline")
 
@@ -123,6 +123,8 @@ class FeaturesStep(EstimatorStep):
             inputs["checkpoint"] = files_fingerprint([path]) if path is not None else "random"
 
         def work(fp: str) -> UnitResult:
+            from stages.features.extract import extract_sequence
+
             start = time.perf_counter()
             frames = read_manifest(layout.frames(sequence), "frames")
             store_dir = layout.feature_store(self.label, sequence)
@@ -162,6 +164,8 @@ def _open_store(layout, label: str, sequence: str) -> FeatureStore:  # noqa: ANN
 
 
 def _registrations(table) -> list[PairRegistration]:  # noqa: ANN001
+    from stages.common.registration import PairRegistration
+
     poses, _ = column_to_matrices(table.column("cam_i_from_cam_j"))
     rows = table.select(["i", "j", "num_matches", "num_inliers", "inlier_ratio", "residual_m", "confidence",
                          "accepted", "reason", "method"]).to_pylist()
@@ -181,6 +185,8 @@ class MatchStep(EstimatorStep):
         inputs = {"features": manifest_fingerprint(layout.features(self.label, sequence))}
 
         def work(fp: str) -> UnitResult:
+            from stages.match.match import match_sequence
+
             start = time.perf_counter()
             features = read_manifest(layout.features(self.label, sequence), "features")
             frames = read_manifest(layout.frames(sequence), "frames")
@@ -208,6 +214,9 @@ class SyncStep(EstimatorStep):
                   "features": manifest_fingerprint(layout.features(self.label, sequence))}
 
         def work(fp: str) -> UnitResult:
+            from stages.common.registration import pair_rows
+            from stages.sync.sync import synchronize_sequence
+
             start = time.perf_counter()
             frames = read_manifest(layout.frames(sequence), "frames")
             store = _open_store(layout, self.label, sequence)
@@ -252,6 +261,10 @@ class RefineStep(EstimatorStep):
             inputs["previous_pass"] = manifest_fingerprint(layout.poses(previous, sequence))
 
         def work(fp: str) -> UnitResult:
+            from stages.refine.consistency import depth_agreement
+            from stages.refine.pass_choice import choose_pass
+            from stages.refine.refine import refine_sequence
+
             start = time.perf_counter()
             frames = read_manifest(layout.frames(sequence), "frames")
             store = _open_store(layout, self.label, sequence)

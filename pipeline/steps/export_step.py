@@ -7,7 +7,7 @@ from pathlib import Path
 
 from manifests import ManifestError, read_manifest, read_metadata
 from stages.common import InputError
-from stages.export import ExportFormat, MeshConfig, export_sequence
+from stages.export import ExportFormat, MeshConfig
 
 from ..context import RunContext, manifest_fingerprint
 from ..fingerprint import fingerprint
@@ -86,6 +86,8 @@ class ExportStep(Stage):
         fp = fingerprint(self.name, self.params, inputs)
 
         def work() -> UnitResult:
+            from stages.export.export import export_sequence  # pycolmap, OpenCV: in the unit, not the driver
+
             frames = read_manifest(layout.frames(sequence), "frames")
             poses = self.source.load(self.ctx, sequence, frames)
             if poses.num_rows == 0:

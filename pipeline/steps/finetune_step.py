@@ -26,9 +26,8 @@ from typing import Any
 
 from manifests import read_manifest, write_manifest
 from stages.common import InputError
-from stages.features.learned import RANDOM_INIT, resolve_checkpoint
-from stages.train import FinetuneConfig, KeypointFinetuneConfig, train
-from stages.train.loop import file_sha256, pick_device
+from stages.features.config import RANDOM_INIT
+from stages.train.config import FinetuneConfig, KeypointFinetuneConfig
 
 from ..context import RunContext, manifest_fingerprint
 from ..fingerprint import fingerprint, to_plain
@@ -84,12 +83,16 @@ class FinetuneStep(Stage):
 
     def parent(self) -> Path | None:
         """The checkpoint the pass used (None: seeded random initialisation); missing -> InputError."""
+        from stages.features.learned import resolve_checkpoint
+
         path = resolve_checkpoint(self.features.checkpoint)
         if path is not None and not path.is_file():
             raise InputError(path, "checkpoint file does not exist (estimate.features.checkpoint)")
         return path
 
     def settings(self) -> dict[str, Any]:
+        from stages.train.loop import pick_device  # torch: only for the learned backend, which trains
+
         on_cuda = pick_device(self.conf.device).type == "cuda"
         return {"train": self.conf.train_config(on_cuda, self.ctx.config.seed), "features_seed": self.features.seed}
 
@@ -112,6 +115,8 @@ class FinetuneStep(Stage):
     def _inputs(self, sequences: list[str]) -> tuple[dict[str, str], Path | None, str | None]:
         layout = self.ctx.layout
         inputs = {f"frames/{s}": manifest_fingerprint(layout.frames(s)) for s in sequences}
+        from stages.train.loop import file_sha256
+
         parent = self.parent()
         parent_sha = file_sha256(parent) if parent is not None else None
         return inputs, parent, parent_sha
@@ -125,6 +130,8 @@ class FinetuneStep(Stage):
         data_fp = hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:32]
 
         def work() -> UnitResult:
+            from stages.train.loop import train
+
             # No pose label is read: the ground-truth column is dropped before the tables reach training.
             tables = [read_manifest(self.ctx.layout.frames(s), "frames").drop_columns(["gt_world_from_cam"])
                       for s in sequences]

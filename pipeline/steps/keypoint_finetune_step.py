@@ -23,19 +23,21 @@ import shutil
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from manifests import column_to_matrices, read_manifest, read_metadata, write_manifest
 from stages.common.feature_store import FeatureStore
-from stages.train.keypoint_descriptor import KeypointFinetuneConfig, file_sha256
-from stages.train.keypoint_finetune import SequenceInput, finetune_keypoints
+from stages.train.config import KeypointFinetuneConfig
 
 from ..context import RunContext, manifest_fingerprint
 from ..fingerprint import fingerprint, to_plain
 from ..runner import Stage, Unit, UnitResult, unplannable_unit
 from .finetune_step import ALL_SEQUENCES, checkpoints_manifest, checkpoints_root, finetune_label
+
+if TYPE_CHECKING:
+    from stages.train.keypoint_finetune import SequenceInput
 
 log = logging.getLogger("syncpose.pipeline")
 
@@ -102,6 +104,9 @@ class KeypointFinetuneStep(Stage):
         data_fp = hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:32]
 
         def work() -> UnitResult:
+            from stages.train.keypoint_descriptor import file_sha256
+            from stages.train.keypoint_finetune import finetune_keypoints
+
             start = time.perf_counter()
             loaded = [self._load(s) for s in sequences]
             estimator_s = sum(self._estimator_runtime(s) for s in sequences)
@@ -141,6 +146,8 @@ class KeypointFinetuneStep(Stage):
         return Unit(self.name, ALL_SEQUENCES, fp, work, qualifier=self.label, params=self.params)
 
     def _load(self, sequence: str) -> SequenceInput:
+        from stages.train.keypoint_finetune import SequenceInput
+
         layout = self.ctx.layout
         frames = read_manifest(layout.frames(sequence), "frames")
         store = FeatureStore.from_manifest(read_manifest(layout.features(self.source, sequence), "features"))
