@@ -113,10 +113,10 @@ class FinetuneStep(Stage):
             return [unplannable_unit(self.name, ALL_SEQUENCES, exc, self.label, self.params)]
 
     def _inputs(self, sequences: list[str]) -> tuple[dict[str, str], Path | None, str | None]:
-        layout = self.ctx.layout
-        inputs = {f"frames/{s}": manifest_fingerprint(layout.frames(s)) for s in sequences}
         from stages.train.loop import file_sha256
 
+        layout = self.ctx.layout
+        inputs = {f"frames/{s}": manifest_fingerprint(layout.frames(s)) for s in sequences}
         parent = self.parent()
         parent_sha = file_sha256(parent) if parent is not None else None
         return inputs, parent, parent_sha
