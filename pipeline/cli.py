@@ -38,7 +38,7 @@ from .steps.report_step import ReportStep
 from .steps.finetune_step import finetune_step, pass_context
 from .train_cli import register as register_train
 from .steps.estimate_steps import ESTIMATOR_STAGES, estimate_label, estimator_steps
-from .steps.sources import GT, pose_labels, resolve_source
+from .steps.sources import pose_labels, resolve_source
 
 log = logging.getLogger("syncpose.cli")
 

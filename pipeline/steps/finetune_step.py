@@ -27,7 +27,7 @@ from typing import Any
 from manifests import read_manifest, write_manifest
 from stages.common import InputError
 from stages.features.config import RANDOM_INIT
-from stages.train.config import FinetuneConfig, KeypointFinetuneConfig
+from stages.train.config import FinetuneConfig
 
 from ..context import RunContext, manifest_fingerprint
 from ..fingerprint import fingerprint, to_plain
