@@ -116,9 +116,11 @@ RetriesOpt = Annotated[int, typer.Option("--retries", min=0, help="Times a unit 
 _executors: dict[tuple, Executor] = {}
 
 
-def _executor(kind: ExecutorKind, jobs: int | None, ray_address: str | None, retries: int) -> Executor:
-    """The command's executor (one per command, made on first use, closed by _finish)."""
-    key = (ExecutorKind(kind), jobs, ray_address, retries)
+def _executor(kind: ExecutorKind, jobs: int | None, ray_address: str | None, retries: int,
+              light: bool = False) -> Executor:
+    """The command's executor (one per command, made on first use, closed by _finish); ``light`` for the
+    commands whose units need no torch (ingest, export, evaluate: see make_executor)."""
+    key = (ExecutorKind(kind), jobs, ray_address, retries, light)
     if key not in _executors:
         try:
             _executors[key] = make_executor(*key)
@@ -312,7 +314,7 @@ def ingest(
     config = _new_config(dataset, root, run_dir, sequences, seed, base_url, verify_images, force)
     ctx = _start(config, verbose, "ingest", dry_run)
     _finish([_guard(run_stage, IngestStep(ctx, force=force), ctx.layout, force=force, dry_run=dry_run,
-                    on_planned=config.save, executor=_executor(executor, jobs, ray_address, retries))])
+                    on_planned=config.save, executor=_executor(executor, jobs, ray_address, retries, light=True))])
 
 
 @app.command()
@@ -345,7 +347,7 @@ def export(
     pose_source = _guard(resolve_source, ctx, source.value, poses)
     step = ExportStep(ctx, format, pose_source, out, voxel=voxel)
     report = _guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run,
-                    executor=_executor(executor, jobs, ray_address, retries))
+                    executor=_executor(executor, jobs, ray_address, retries, light=True))
     if not dry_run:
         log.info("exported to %s", step.out_dir)
     _finish([report])
@@ -373,7 +375,7 @@ def evaluate(
     else:
         step = EvaluateStep(ctx, source=_guard(resolve_source, ctx, source.value, poses), label=label)
     _finish([_guard(run_stage, step, ctx.layout, force=force, dry_run=dry_run,
-                    executor=_executor(executor, jobs, ray_address, retries))])
+                    executor=_executor(executor, jobs, ray_address, retries, light=True))])
 
 
 def _trajectory_files(ctx: RunContext, trajectory: Path, sequence: str | None) -> dict[str, Path | None]:

@@ -132,10 +132,11 @@ def ray_available() -> bool:
 
 
 def make_executor(kind: ExecutorKind | str = ExecutorKind.local, jobs: int | None = 1, ray_address: str | None = None,
-                  retries: int = 3) -> Executor:
+                  retries: int = 3, light: bool = False) -> Executor:
     """The executor for ``--executor/--jobs/--ray-address/--retries`` (``jobs`` None: chosen per stage from
     the cores and the sequences); raises ExecutorUnavailable for Ray when it is not installed (checked now,
-    before any unit runs)."""
+    before any unit runs). ``light``: the command's units need no torch, syncmatch or scipy (ingest, export,
+    evaluate), so a local pool's forkserver does not import them (``pool.LIGHT_PRELOAD``)."""
     kind = ExecutorKind(kind)
     if jobs is None:
         if kind is ExecutorKind.local and ray_address is None:
@@ -143,7 +144,7 @@ def make_executor(kind: ExecutorKind | str = ExecutorKind.local, jobs: int | Non
 
             from .auto import AutoExecutor
 
-            return AutoExecutor(available_cores(), retries=retries)
+            return AutoExecutor(available_cores(), retries=retries, preload=_preload(light))
         jobs = 1  # Ray: all the CPUs of the instance (a local one) or of the cluster
     elif jobs < 1:
         raise ValueError(f"--jobs must be at least 1, got {jobs}")
@@ -158,10 +159,16 @@ def make_executor(kind: ExecutorKind | str = ExecutorKind.local, jobs: int | Non
     if jobs > 1:
         from .pool import ProcessPool
 
-        return ProcessPool(jobs, retries=retries)
+        return ProcessPool(jobs, retries=retries, preload=_preload(light))
     from .local import LocalExecutor
 
     return LocalExecutor()
+
+
+def _preload(light: bool) -> tuple[str, ...]:
+    from .pool import LIGHT_PRELOAD, PRELOAD
+
+    return LIGHT_PRELOAD if light else PRELOAD
 
 
 __all__ = ["Executor", "ExecutorKind", "ExecutorUnavailable", "StageSpec", "make_executor", "ray_available",

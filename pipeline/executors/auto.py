@@ -27,9 +27,10 @@ log = logging.getLogger("syncpose.pipeline")
 class AutoExecutor(Executor):
     name = "local"
 
-    def __init__(self, cores: int, retries: int = 3) -> None:
+    def __init__(self, cores: int, retries: int = 3, preload: tuple[str, ...] | None = None) -> None:
         self.cores = max(1, cores)
         self.retries = retries
+        self.preload = preload  # the pool's forkserver preload (None: pool.PRELOAD)
         self._local = LocalExecutor(cpu_budget=self.cores)
         self._pool: ProcessPool | None = None
         self._width = 1
@@ -50,7 +51,8 @@ class AutoExecutor(Executor):
         if width > 1:
             if self._pool is None:
                 # Sized once, for the cores: a later stage with fewer sequences submits fewer units at once.
-                self._pool = ProcessPool(self.cores, retries=self.retries, cpu_budget=max(1, self.cores // width))
+                self._pool = ProcessPool(self.cores, retries=self.retries, cpu_budget=max(1, self.cores // width),
+                                         **({} if self.preload is None else {"preload": self.preload}))
                 log.info("%d sequences: a process pool of %d workers", parallel, self.cores)
             self._current = self._pool
         else:

@@ -6,6 +6,8 @@ single sequence here."""
 
 from __future__ import annotations
 
+import os
+import sys
 from collections import deque
 from typing import TYPE_CHECKING
 
@@ -16,16 +18,41 @@ if TYPE_CHECKING:
     from ..state import StateStore
 
 
-def _set_library_threads(torch_threads: int, cv2_threads: int | None = None) -> tuple[int, int]:
-    """Set torch's and OpenCV's thread counts (OpenCV's to ``torch_threads`` unless given); the previous pair."""
-    import cv2
-    import torch
+def _set_library_threads(torch_threads: int, cv2_threads: int | None = None) -> tuple[int | None, int, str | None]:
+    """Set torch's and OpenCV's thread counts (OpenCV's to ``torch_threads`` unless given); what to restore.
 
-    saved = (torch.get_num_threads(), cv2.getNumThreads())
-    if torch.get_num_threads() != torch_threads:
-        torch.set_num_threads(torch_threads)
+    Torch is not imported for this: ingest, export and evaluate units never use it, and importing it costs
+    seconds. Where it is not loaded yet, OMP_NUM_THREADS is set instead, which torch reads for its intra-op
+    threads when a unit imports it (restored after the unit; torch, once loaded, keeps the count)."""
+    import cv2
+
+    torch = sys.modules.get("torch")
+    saved_env = os.environ.get("OMP_NUM_THREADS")
+    if torch is None:
+        saved_torch = None
+        os.environ["OMP_NUM_THREADS"] = str(torch_threads)
+    else:
+        saved_torch = torch.get_num_threads()
+        if saved_torch != torch_threads:
+            torch.set_num_threads(torch_threads)
+    saved = (saved_torch, cv2.getNumThreads(), saved_env)
     cv2.setNumThreads(torch_threads if cv2_threads is None else cv2_threads)
     return saved
+
+
+def _restore_library_threads(saved: tuple[int | None, int, str | None]) -> None:
+    """Undo :func:`_set_library_threads` (torch only where it was loaded before)."""
+    import cv2
+
+    torch_threads, cv2_threads, env = saved
+    torch = sys.modules.get("torch")
+    if torch is not None and torch_threads is not None and torch.get_num_threads() != torch_threads:
+        torch.set_num_threads(torch_threads)
+    cv2.setNumThreads(cv2_threads)
+    if env is None:
+        os.environ.pop("OMP_NUM_THREADS", None)
+    else:
+        os.environ["OMP_NUM_THREADS"] = env
 
 
 class LocalExecutor(Executor):
@@ -49,7 +76,7 @@ class LocalExecutor(Executor):
         try:
             run_unit_here(unit, store, report)
         finally:
-            _set_library_threads(*saved)
+            _restore_library_threads(saved)
             set_cpu_budget(None)
         return stage, unit
 

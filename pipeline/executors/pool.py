@@ -39,6 +39,9 @@ THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"
 PRELOAD = ("pipeline.executors.worker", "pipeline.steps", "pipeline.steps.estimate_steps",
            "stages.features.extract", "stages.match.match", "stages.sync.sync", "stages.refine.refine",
            "stages.refine.pass_choice", "stages.export.export")
+#: For commands whose units need none of that (ingest, export, evaluate): a forkserver importing torch,
+#: syncmatch and scipy would only delay their first unit by the seconds those imports take.
+LIGHT_PRELOAD = ("pipeline.executors.worker", "pipeline.steps")
 
 
 def _start_forkserver(threads: int) -> None:
@@ -73,10 +76,11 @@ class _Job:
 class ProcessPool(Executor):
     name = "local"
 
-    def __init__(self, jobs: int, retries: int = 3, cpu_budget: int = 1) -> None:
+    def __init__(self, jobs: int, retries: int = 3, cpu_budget: int = 1, preload: tuple[str, ...] = PRELOAD) -> None:
         self.jobs = jobs
         self.retries = retries
         self.cpu_budget = cpu_budget  # cores per worker (stages.common.cpus; and its BLAS/OpenMP threads)
+        self.preload = preload  # what the forkserver imports (once per process: the first pool's list holds)
         self._pool: ProcessPoolExecutor | None = None
         self._futures: dict[Future, _Job] = {}
         self._waiting: list[_Job] = []  # for the next pool, while the current one is broken
@@ -93,7 +97,7 @@ class ProcessPool(Executor):
     def _get_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
             context = multiprocessing.get_context("forkserver")
-            context.set_forkserver_preload(list(PRELOAD))
+            context.set_forkserver_preload(list(self.preload))
             _start_forkserver(self.cpu_budget)
             self._pool = ProcessPoolExecutor(self.jobs, mp_context=context, initializer=init_pool_worker,
                                              initargs=(os.getpid(), self.cpu_budget))

@@ -11,6 +11,7 @@ import ctypes
 import logging
 import os
 import socket
+import sys
 import threading
 import time
 import traceback
@@ -211,18 +212,20 @@ def init_pool_worker(driver_pid: int, cpu_budget: int = 1) -> None:
     """Pool worker start-up: a worker must not outlive the driver (a SIGKILLed driver leaves no worker
     writing into a run directory whose lock is free again), so the kernel kills it with its parent (the
     forkserver) and a thread checks the driver itself every half second (:func:`driver_alive`).
-    Its units get ``cpu_budget`` cores (torch and OpenCV threads too)."""
+    Its units get ``cpu_budget`` cores (torch and OpenCV threads too). Torch is set here only where the
+    forkserver preloaded it; a light pool's worker (pool.LIGHT_PRELOAD) that imports it later takes its
+    thread count from OMP_NUM_THREADS, which the forkserver's environment holds (pool._start_forkserver)."""
     global _in_pool
     _in_pool = True
     import signal
 
     import cv2
-    import torch
 
     from stages.common.cpus import set_cpu_budget
 
     set_cpu_budget(cpu_budget)
-    torch.set_num_threads(cpu_budget)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(cpu_budget)
     cv2.setNumThreads(cpu_budget)
 
     _prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)

@@ -82,3 +82,52 @@ def test_sync_config_bridge_steps_match_syncmatch() -> None:
     from stages.sync.config import BRIDGE_STEPS
 
     assert BRIDGE_STEPS == syncmatch.BRIDGE_STEPS
+
+
+# A pool's workers, in a fresh interpreter (the forkserver is one per process: this test process's is started).
+_POOL_PROBE = """
+import json, sys
+from pipeline.executors.pool import LIGHT_PRELOAD, PRELOAD, ProcessPool
+pool = ProcessPool(2, preload=LIGHT_PRELOAD if sys.argv[1] == "light" else PRELOAD)
+try:
+    loaded = pool._get_pool().submit(eval, "sorted(m for m in ('torch', 'syncmatch', 'scipy') if m in __import__('sys').modules)")
+    print(json.dumps(loaded.result(timeout=120)))
+finally:
+    pool.close()
+"""
+
+
+@pytest.mark.parametrize("kind", ["light", "full"])
+def test_a_light_pools_workers_start_without_torch(kind: str) -> None:
+    """ingest, export and evaluate run their units on a pool whose forkserver imports no torch, syncmatch or
+    scipy (their units need none); the estimator commands' pools start with them."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    done = subprocess.run([sys.executable, "-c", _POOL_PROBE, kind], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=180)
+    assert done.returncode == 0, done.stderr[-3000:]
+    loaded = json.loads(done.stdout.splitlines()[-1])
+    assert loaded == ([] if kind == "light" else ["scipy", "syncmatch", "torch"]), loaded
+
+
+_THREADS_PROBE = """
+import json, os, sys
+from pipeline.executors.local import _restore_library_threads, _set_library_threads
+saved = _set_library_threads(1)
+before = "torch" in sys.modules
+import torch  # what a unit does when it needs torch
+inside = torch.get_num_threads()
+_restore_library_threads(saved)
+print(json.dumps([before, inside, os.environ.get("OMP_NUM_THREADS")]))
+"""
+
+
+def test_a_local_unit_loads_torch_only_if_it_uses_it_and_then_on_its_cores() -> None:
+    """The sequential executor no longer imports torch to set its threads (an ingest unit never uses it);
+    a unit that imports torch still gets the unit's core budget (--jobs 1: one thread), and the environment
+    is left as it was."""
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    env["PYTHONPATH"] = str(REPO)
+    done = subprocess.run([sys.executable, "-c", _THREADS_PROBE], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert json.loads(done.stdout.splitlines()[-1]) == [False, 1, None]
