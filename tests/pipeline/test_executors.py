@@ -180,6 +180,8 @@ def test_ray_missing_or_bad_options_are_clear_errors(root: Path, tmp_path: Path,
     assert code == 2 and "--ray-address goes with --executor ray" in out
 
 
+# make test-slow: in make test, test_multinode's removed node (its busy worker with it) covers a lost Ray worker.
+@pytest.mark.slow
 @needs_ray
 def test_ray_equals_local_when_a_worker_is_killed_mid_unit(root: Path, reference, tmp_path: Path) -> None:  # noqa: ANN001
     """Ray names a busy worker ``ray::execute_unit``: SIGKILL it, the task is retried, the result is the same."""

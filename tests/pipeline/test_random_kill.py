@@ -27,7 +27,7 @@ from .helpers import REPO
 from .run_outputs import differences, snapshot, temporaries
 
 SEED = int(os.environ.get("SYNCPOSE_KILL_SEED", "11"))  # another seed: other moments (for soak runs)
-KILLS = int(os.environ.get("SYNCPOSE_KILL_COUNT", "3"))  # more for soak runs
+KILLS = int(os.environ.get("SYNCPOSE_KILL_COUNT", "2"))  # more for soak runs; make test-slow also runs 2 more
 STARTED = re.compile(r"syncpose \S+ annotate: ")  # the first line a command logs (pipeline/cli.py _start)
 
 
@@ -65,7 +65,8 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-def test_random_kills_then_a_rerun_match_an_uninterrupted_run(dataset: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("kills", [KILLS, pytest.param(KILLS + 2, marks=pytest.mark.slow)])
+def test_random_kills_then_a_rerun_match_an_uninterrupted_run(dataset: Path, tmp_path: Path, kills: int) -> None:
     # two run directories at the same depth, so relative paths in the exports compare equal
     clean, killed = tmp_path / "clean" / "run", tmp_path / "killed" / "run"
     proc = _start(dataset, clean, tmp_path / "clean.log")
@@ -78,7 +79,7 @@ def test_random_kills_then_a_rerun_match_an_uninterrupted_run(dataset: Path, tmp
     assert any(rel.startswith("manifests/") for rel in expected)
 
     rng = random.Random(SEED)
-    moments = sorted(rng.uniform(0.0, duration) for _ in range(KILLS))
+    moments = sorted(rng.uniform(0.0, duration) for _ in range(kills))
     history = []
     for k, (moment, previous) in enumerate(zip(moments, [0.0, *moments])):
         delay = moment - previous
