@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 from . import Executor
 from .local import LocalExecutor
-from .pool import ProcessPool
+from .pool import PRELOAD, ProcessPool
 
 if TYPE_CHECKING:
     from ..runner import Stage, StageReport, Unit
@@ -27,10 +27,10 @@ log = logging.getLogger("syncpose.pipeline")
 class AutoExecutor(Executor):
     name = "local"
 
-    def __init__(self, cores: int, retries: int = 3, preload: tuple[str, ...] | None = None) -> None:
+    def __init__(self, cores: int, retries: int = 3, preload: tuple[str, ...] = PRELOAD) -> None:
         self.cores = max(1, cores)
         self.retries = retries
-        self.preload = preload  # the pool's forkserver preload (None: pool.PRELOAD)
+        self.preload = preload  # what the pool's forkserver imports
         self._local = LocalExecutor(cpu_budget=self.cores)
         self._pool: ProcessPool | None = None
         self._width = 1
@@ -52,7 +52,7 @@ class AutoExecutor(Executor):
             if self._pool is None:
                 # Sized once, for the cores: a later stage with fewer sequences submits fewer units at once.
                 self._pool = ProcessPool(self.cores, retries=self.retries, cpu_budget=max(1, self.cores // width),
-                                         **({} if self.preload is None else {"preload": self.preload}))
+                                         preload=self.preload)
                 log.info("%d sequences: a process pool of %d workers", parallel, self.cores)
             self._current = self._pool
         else:

@@ -18,8 +18,8 @@ if TYPE_CHECKING:
     from ..state import StateStore
 
 
-def _set_library_threads(torch_threads: int, cv2_threads: int | None = None) -> tuple[int | None, int, str | None]:
-    """Set torch's and OpenCV's thread counts (OpenCV's to ``torch_threads`` unless given); what to restore.
+def _set_library_threads(threads: int) -> tuple[int | None, int, str | None]:
+    """Set torch's and OpenCV's thread counts to ``threads``; what to restore.
 
     Torch is not imported for this: ingest, export and evaluate units never use it, and importing it costs
     seconds. Where it is not loaded yet, OMP_NUM_THREADS is set instead, which torch reads for its intra-op
@@ -30,13 +30,13 @@ def _set_library_threads(torch_threads: int, cv2_threads: int | None = None) -> 
     saved_env = os.environ.get("OMP_NUM_THREADS")
     if torch is None:
         saved_torch = None
-        os.environ["OMP_NUM_THREADS"] = str(torch_threads)
+        os.environ["OMP_NUM_THREADS"] = str(threads)
     else:
         saved_torch = torch.get_num_threads()
-        if saved_torch != torch_threads:
-            torch.set_num_threads(torch_threads)
+        if saved_torch != threads:
+            torch.set_num_threads(threads)
     saved = (saved_torch, cv2.getNumThreads(), saved_env)
-    cv2.setNumThreads(torch_threads if cv2_threads is None else cv2_threads)
+    cv2.setNumThreads(threads)
     return saved
 
 

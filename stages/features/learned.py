@@ -27,6 +27,8 @@ def pick_device(name: str) -> torch.device:
 
 #: The checkpoint shipped in the repository (trained self-supervised on synthetic sequences; README "Training").
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "syncmatch_synth_v1.pt"
+
+
 def resolve_checkpoint(checkpoint: str | None) -> Path | None:
     """The checkpoint file a ``FeatureConfig.checkpoint`` value means; None = seeded random initialisation.
 

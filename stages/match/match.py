@@ -10,12 +10,12 @@ import pyarrow as pa
 
 from stages.common.feature_store import FeatureStore
 from stages.common.match_store import write_matches
-from stages.common.registration import PairRegistration, RegistrationConfig, pair_rows, register_pairs
+from stages.common.registration import PairRegistration, pair_rows, register_pairs
 from stages.common.progress import track
 
-from .candidates import CandidateConfig, candidate_pairs
+from .candidates import candidate_pairs
 from .config import MatchStageConfig  # defined there (no torch); re-exported with the configs it holds
-from .geometric import GeometricConfig, second_chance
+from .geometric import second_chance
 
 log = logging.getLogger("syncpose.match")
 

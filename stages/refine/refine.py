@@ -21,7 +21,7 @@ from stages.common.feature_store import FeatureStore
 from stages.common.poses import interpolate_missing
 from stages.common.rgbd import Camera, load_depth
 
-from .bundle import BundleConfig, bundle_adjust
+from .bundle import bundle_adjust
 from .config import RefineConfig  # defined there (no scipy); re-exported
 from .consistency import pair_residuals
 from .holdout import holdout_error, holdout_triangulation_error, split_holdout
