@@ -1,4 +1,5 @@
-"""build_tracks: union-find over (frame, keypoint) nodes, conflicts dropped, min_length, determinism."""
+"""build_tracks: (frame, keypoint) nodes linked from the shortest frame gap up, conflicting joins refused,
+min_length, determinism."""
 
 from __future__ import annotations
 
@@ -34,12 +35,21 @@ def test_chains_across_pairs_merge() -> None:
     assert tracks.track[(tracks.frame == 0) & (tracks.keypoint == 5)][0] == 2
 
 
-def test_conflicting_track_is_dropped_and_others_kept() -> None:
-    # 0:5 - 1:7 - 2:3, and a loop pair 0:5 - 2:4: frame 2 would hold keypoints 3 and 4 in one track.
+def test_a_conflicting_join_is_refused_and_the_tracks_stay() -> None:
+    # 0:5 - 1:7 - 2:3, and a gap-2 pair 0:5 - 2:4: frame 2 would hold keypoints 3 and 4 in one track.
     pairs = np.array([[0, 1], [1, 2], [0, 2], [1, 2]])
     matches = [np.array([[5, 7], [6, 8]]), np.array([[7, 3], [8, 1]]), np.array([[5, 4]]), np.zeros((0, 2), int)]
     tracks = build_tracks(pairs, matches)
-    assert _as_sets(tracks) == {frozenset({(0, 6), (1, 8), (2, 1)})}
+    assert _as_sets(tracks) == {frozenset({(0, 5), (1, 7), (2, 3)}), frozenset({(0, 6), (1, 8), (2, 1)})}
+
+
+def test_a_conflict_of_short_gaps_drops_only_its_own_join() -> None:
+    # Consecutive pairs would join 0:0 - 1:0 - 2:0 and 1:0 - 2:1 (frame 2 twice): that level's join of the
+    # group is refused, the other chain and the gap-2 join of its own track stay.
+    pairs = np.array([[0, 1], [1, 2], [1, 2], [0, 2]])
+    matches = [np.array([[0, 0], [1, 1]]), np.array([[0, 0], [1, 2]]), np.array([[0, 1]]), np.array([[1, 2]])]
+    tracks = build_tracks(pairs, matches)
+    assert _as_sets(tracks) == {frozenset({(0, 1), (1, 1), (2, 2)})}
 
 
 def test_min_length_filters_short_tracks() -> None:
@@ -89,6 +99,36 @@ def test_large_random_matches_recover_the_true_points() -> None:
     for t in range(0, tracks.num_tracks, 37):  # spot-check
         assert len(np.unique(seen[tracks.track == t])) == 1
     # Each 3D point lands in one track at most once per frame.
+    assert len(np.unique(tracks.track.astype(np.int64) * num_frames + tracks.frame)) == len(tracks)
+
+
+def test_wrong_matches_of_wide_pairs_do_not_break_up_the_tracks() -> None:
+    """40 frames matched all pairs (as a short sequence is), 2% of the matches wrong: most observations stay in
+    tracks, and the tracks are of one point almost everywhere. Linking all matches at once and dropping every
+    component with two keypoints of one frame kept almost none of them."""
+    rng = np.random.default_rng(1)
+    num_frames, num_points, per_frame = 40, 600, 300
+    point_of = [rng.permutation(np.arange(num_points))[:per_frame] for _ in range(num_frames)]
+    pairs, matches = [], []
+    for i in range(num_frames):
+        for j in range(i + 1, num_frames):
+            inverse = np.full(num_points, -1)
+            inverse[point_of[j]] = np.arange(per_frame)
+            kb = inverse[point_of[i]]
+            ka = np.flatnonzero(kb >= 0)
+            m = np.stack([ka, kb[ka]], 1)
+            wrong = rng.random(len(m)) < 0.02
+            m[wrong, 1] = rng.integers(0, per_frame, int(wrong.sum()))  # may break the one-to-one matching too
+            pairs.append((i, j))
+            matches.append(m)
+    tracks = build_tracks(np.array(pairs), matches)
+    observed = sum(len(np.unique(np.concatenate([m[:, 0] for (i, _), m in zip(pairs, matches) if i == f] +
+                                                [m[:, 1] for (_, j), m in zip(pairs, matches) if j == f])))
+                   for f in range(num_frames))
+    assert len(tracks) > 0.8 * observed
+    seen = np.array([point_of[f][k] for f, k in zip(tracks.frame, tracks.keypoint)])
+    pure = [np.bincount(seen[tracks.track == t]).max() / np.sum(tracks.track == t) for t in range(tracks.num_tracks)]
+    assert np.mean(pure) > 0.95
     assert len(np.unique(tracks.track.astype(np.int64) * num_frames + tracks.frame)) == len(tracks)
 
 
