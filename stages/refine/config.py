@@ -42,12 +42,22 @@ class BundleConfig:
             raise ValueError("loss_scale must be > 0, max_iterations >= 1, min_track_length >= 2")
 
 
+def _refine_bundle() -> BundleConfig:
+    """The refine stage's bundle settings. Chosen on the 18 sequences of the accuracy benchmark (every synthetic
+    family, the real-like ones, the sparse keyframes and the TUM sample) once the tracks stopped losing most
+    observations (docs/refinement.md, "Tracks"): 200-frame windows and a Cauchy loss as before, and keypoints
+    trusted to 0.3 px with the loss bending at 1 sigma (the bundle adjustment alone on TUM: 1.84 cm; with the
+    earlier 1 px and 2 sigma 1.89 cm, and worse on most synthetic sequences)."""
+    return BundleConfig(window=200, overlap=50, loss="cauchy", pixel_sigma=0.3, loss_scale=1.0,
+                        max_iterations=8)
+
+
 @dataclass
 class JointConfig:
     """Settings of :func:`joint_adjust` (see the module docstring for the model and the weights)."""
 
     # windows, noise model and robust loss; the refine stage passes its own bundle settings here
-    bundle: BundleConfig = field(default_factory=lambda: BundleConfig(window=200, overlap=50, loss="cauchy"))
+    bundle: BundleConfig = field(default_factory=_refine_bundle)
     dense_weight: float = 1.0
     dense_points_per_edge: float = 100.0  # an edge direction weighs at most this many independent points
     dense_samples: int = 300  # depth pixels sampled per frame (regular grid over the valid ones)
@@ -98,15 +108,16 @@ class RefineConfig:
     tracks triangulated from their pixels only: independent of the depth's errors), ``depth`` (held
     observations lifted with their depth and reprojected) or ``both`` (both must drop).
 
-    Defaults chosen on the misregistered-depth synthetic family and the real TUM sample together (see
-    the README): windows of 200 frames (40-frame windows held too many frames fixed and lost accuracy on
-    both), a Cauchy loss, and the two-sided check, which rejects the refinement on the synthetic family
-    (where it hurt) and keeps it on the real sample (where it helped)."""
+    Defaults chosen on the accuracy benchmark's 17 synthetic sequences and the real TUM sample together
+    (docs/refinement.md): windows of 200 frames (40-frame windows held too many frames fixed), a Cauchy
+    loss, and the two-sided check with ``min_gain`` 0: the refined poses are kept unless either held-aside
+    error rises. (A 2% gain was required while the tracks lost most observations and the bundle adjustment
+    was worse than the synchronized poses on most sequences; with full tracks it is better on 16 of 18.)"""
 
     method: str = "bundle"
-    bundle: BundleConfig = field(default_factory=lambda: BundleConfig(window=200, overlap=50, loss="cauchy"))
+    bundle: BundleConfig = field(default_factory=_refine_bundle)
     holdout_fraction: float = 0.15
-    min_gain: float = 0.02
+    min_gain: float = 0.0  # 0: kept unless a held-aside error rises (docs/refinement.md, "Tracks")
     check: str = "both"
     max_step_change_m: float = 0.05  # between consecutive registered frames: the refinement may change the
     max_step_change_ratio: float = 0.5  # relative translation by at most this (+ this share of the step)
