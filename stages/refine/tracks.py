@@ -103,13 +103,10 @@ def _merge(labels: np.ndarray, a: np.ndarray, b: np.ndarray, node_frame: np.ndar
 
 
 def _link_by_gap(a: np.ndarray, b: np.ndarray, gap: np.ndarray, node_frame: np.ndarray, num_nodes: int) -> np.ndarray:
-    """[nodes] track label of each node: matches linked from the shortest frame gap up (1, 2, 3-4, 5-8, ...).
-
-    Linking everything at once and dropping each component that holds two keypoints of one frame loses most
-    tracks once a sequence matches many pairs (one wrong match anywhere in a component drops all of it; on a
-    60-frame sequence matched all-pairs it kept 1,332 of ~22,000 observations). Linked level by level, a
-    wrong match can only block the joins of its own level in its own group: the tracks of the shorter gaps,
-    which almost never conflict (consecutive frames with one-to-one matches form chains), stay."""
+    """[nodes] track label of each node: matches linked from the shortest frame gap up (1, 2, 3-4, 5-8, ...;
+    why: the module docstring). A wrong match can only block the joins of its own level in its own group, so
+    the tracks of the shorter gaps, which almost never conflict (consecutive frames with one-to-one matches
+    form chains), stay."""
     labels = np.arange(num_nodes)
     for low, high in _gap_levels(int(gap.max())):
         level = (gap >= low) & (gap <= high)
