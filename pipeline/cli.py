@@ -600,7 +600,7 @@ def _stage_command(stage: str):  # noqa: ANN202 - builds one typer command per e
         "features": "Detect, describe and lift keypoints of every frame (rootsift or syncmatch backend).",
         "match": "Register candidate pairs (window, all pairs for short sequences, retrieval loops).",
         "sync": "Robust global synchronization, pose-based loop closures, GART re-matching, poses for every frame.",
-        "refine": "Bundle adjustment with a depth prior, kept per sequence only when held-aside matches agree.",
+        "refine": "Bundle adjustment with a depth prior and dense odometry factors, kept unless held-aside matches disagree.",
     }[stage]
     return command
 

@@ -59,6 +59,7 @@ from scipy.sparse import coo_matrix, csr_matrix
 from scipy.spatial.transform import Rotation
 
 from .config import LOSSES, SOLVERS, BundleConfig  # defined there so that reading them imports no scipy; re-exported
+from .pose_factors import PoseFactors, adjoint, left_errors, whitening
 from .tracks import Tracks
 
 logger = logging.getLogger("syncpose.refine")
@@ -139,7 +140,8 @@ class _WindowProblem:
     x = [6 per free frame (omega, v)] + [3 per point (world X)].
     """
 
-    def __init__(self, cam_from_world, free, obs_frame, obs_point, uv, z, obs_k, points, config: BundleConfig):
+    def __init__(self, cam_from_world, free, obs_frame, obs_point, uv, z, obs_k, points, config: BundleConfig,
+                 factors: PoseFactors | None = None):
         self.R0 = cam_from_world[:, :3, :3]
         self.t0 = cam_from_world[:, :3, 3]
         self.free = free
@@ -157,6 +159,14 @@ class _WindowProblem:
         )  # [O x 3]; the z row is 0 where there is no depth, so its residual and Jacobian vanish
         self._cache_x: np.ndarray | None = None
         self._structure: tuple | None = None
+        # relative-pose factors (frames local to the window); their Jacobians are constant (first order)
+        self.factors = factors if factors is not None and len(factors) else None
+        if self.factors is not None:
+            f = self.factors
+            Lt = whitening(f.information)
+            self.factor_Lt = Lt
+            self.factor_Ja = -Lt @ adjoint(f.cam_b_from_cam_a) * free[f.a][:, None, None]
+            self.factor_Jb = Lt * free[f.b][:, None, None]
 
     def _pose_increments(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per frame: rotation [F x 3 x 3], translation [F x 3], rotation vector [F x 3] (0 for fixed)."""
@@ -205,8 +215,20 @@ class _WindowProblem:
         J_point = A @ (dR[f] @ self.R0[f])
         return res, J_pose, J_point
 
+    def factor_residuals(self, x: np.ndarray) -> np.ndarray:
+        """[E x 6] whitened residuals of the relative-pose factors at x (empty without factors)."""
+        if self.factors is None:
+            return np.zeros((0, 6))
+        C = self.poses(x)
+        r = left_errors(C[self.factors.a], C[self.factors.b], self.factors.cam_b_from_cam_a)
+        return np.einsum("eij,ej->ei", self.factor_Lt, r)
+
     def cost(self, x: np.ndarray, config: BundleConfig) -> float:
-        return _robust_cost(self.evaluate(x), self.has_depth, config.loss, config.loss_scale)
+        cost = _robust_cost(self.evaluate(x), self.has_depth, config.loss, config.loss_scale)
+        if self.factors is not None:
+            rho, _ = _rho(np.sum(self.factor_residuals(x) ** 2, 1), config.loss, config.factor_loss_scale)
+            cost += 0.5 * float(rho.sum())
+        return cost
 
     # --- flat views for scipy.optimize.least_squares -------------------------------------------
     def residuals(self, x: np.ndarray) -> np.ndarray:
@@ -286,6 +308,8 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig) -> tuple
         cols = (3 * pt[fo])[:, None, None] + np.arange(3)[None, None, :]
         rows, cols = np.broadcast_to(rows, Hpl_o.shape).ravel(), np.broadcast_to(cols, Hpl_o.shape).ravel()
         Hpl = csr_matrix((Hpl_o.ravel(), (rows, cols)), shape=(6 * nf, 3 * T))
+        if problem.factors is not None:
+            _add_factor_terms(problem, x, config, Hpp, gp)
         diag_p = np.maximum(np.diag(Hpp), 1e-9)
         diag_l = np.maximum(np.einsum("tii->ti", Hll), 1e-9)
         while True:
@@ -324,6 +348,27 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig) -> tuple
             reason = "step_tolerance"
             break
     return x, it, reason
+
+
+def _add_factor_terms(problem: _WindowProblem, x: np.ndarray, config: BundleConfig, Hpp: np.ndarray,
+                      gp: np.ndarray) -> None:
+    """Add the relative-pose factors' IRLS normal equations to Hpp [6F' x 6F'] and gp [6F'] in place."""
+    f = problem.factors
+    r = problem.factor_residuals(x)
+    _, w = _rho(np.sum(r**2, 1), config.loss, config.factor_loss_scale)
+    idx = problem.free_index
+    for frame, J in ((f.a, problem.factor_Ja), (f.b, problem.factor_Jb)):
+        ok = problem.free[frame]
+        for e in np.flatnonzero(ok):
+            i = 6 * idx[frame[e]]
+            gp[i : i + 6] += w[e] * J[e].T @ r[e]
+    for fr1, J1 in ((f.a, problem.factor_Ja), (f.b, problem.factor_Jb)):
+        for fr2, J2 in ((f.a, problem.factor_Ja), (f.b, problem.factor_Jb)):
+            ok = problem.free[fr1] & problem.free[fr2]
+            blocks = w[:, None, None] * np.einsum("eri,erj->eij", J1, J2)
+            for e in np.flatnonzero(ok):
+                i, j = 6 * idx[fr1[e]], 6 * idx[fr2[e]]
+                Hpp[i : i + 6, j : j + 6] += blocks[e]
 
 
 def _block_diag_sparse(blocks: np.ndarray) -> csr_matrix:
@@ -377,6 +422,7 @@ def bundle_adjust(
     depths: Callable[[np.ndarray, np.ndarray], np.ndarray],
     fixed: np.ndarray | None = None,
     config: BundleConfig = BundleConfig(),
+    pose_factors: PoseFactors | None = None,
 ) -> BundleResult:
     """Refine camera poses by windowed bundle adjustment with a depth prior (module docstring).
 
@@ -390,6 +436,8 @@ def bundle_adjust(
         fixed: frames held fixed: [N] bool mask or int indices. None = frame 0. A window where no frame
             is fixed (by this, or by an earlier window) holds its first frame.
         config: see :class:`BundleConfig`.
+        pose_factors: relative-pose measurements between frames (e.g. dense RGB-D odometry), optimised with
+            the tracks (:mod:`stages.refine.pose_factors`); a window uses those with both frames inside it.
 
     Returns:
         BundleResult; frames that no window could constrain keep their initial pose.
@@ -410,6 +458,12 @@ def bundle_adjust(
     if len(tracks) and (tracks.frame.min() < 0 or tracks.frame.max() >= n):
         raise ValueError(f"track observations reference frames outside 0..{n - 1}")
     fixed_mask = _fixed_mask(fixed, n)
+    if pose_factors is not None and len(pose_factors):
+        if config.solver != "lm":
+            raise ValueError(f"relative-pose factors need the 'lm' solver, got {config.solver!r}")
+        ends = np.concatenate([pose_factors.a, pose_factors.b])
+        if ends.min() < 0 or ends.max() >= n:
+            raise ValueError(f"relative-pose factors reference frames outside 0..{n - 1}")
 
     frame_all = tracks.frame.astype(np.int64)
     uv_all = np.asarray(pixels(tracks.frame, tracks.keypoint), dtype=np.float64)
@@ -442,8 +496,15 @@ def bundle_adjust(
         held = done[s:e] | fixed_mask[s:e]
         if not held.any():
             held[0] = True
+        window_factors = None
+        if pose_factors is not None and len(pose_factors):
+            inside = (pose_factors.a >= s) & (pose_factors.a < e) & (pose_factors.b >= s) & (pose_factors.b < e)
+            window_factors = pose_factors.subset(inside)
+            window_factors.a -= s
+            window_factors.b -= s
         window = _solve_window(
-            s, e, held, frame_s[lo:hi], track_s[lo:hi], uv_s[lo:hi], z_s[lo:hi], cam_from_world, intrinsics, config
+            s, e, held, frame_s[lo:hi], track_s[lo:hi], uv_s[lo:hi], z_s[lo:hi], cam_from_world, intrinsics, config,
+            window_factors,
         )
         done[s:e] = True
         if window is None:
@@ -477,7 +538,8 @@ def bundle_adjust(
     return result
 
 
-def _solve_window(s, e, held, frame, track, uv, z, cam_from_world, intrinsics, config: BundleConfig):
+def _solve_window(s, e, held, frame, track, uv, z, cam_from_world, intrinsics, config: BundleConfig,
+                  factors: PoseFactors | None = None):
     """Optimise frames [s, e) (``held`` [e-s] bool frames fixed) on the observations given (all inside
     the window). Returns (cam_from_world [e-s x 4 x 4], free [e-s] bool, used [O] bool, track ids used, initial cost,
     final cost, iterations), or None when nothing in the window can be optimised."""
@@ -505,7 +567,9 @@ def _solve_window(s, e, held, frame, track, uv, z, cam_from_world, intrinsics, c
     free &= ~held
     if not free.any():
         return None
-    problem = _WindowProblem(poses, free, local[keep], point_of, uv[keep], z[keep], k[keep], points, config)
+    if factors is not None:
+        factors = factors.subset(free[factors.a] | free[factors.b])
+    problem = _WindowProblem(poses, free, local[keep], point_of, uv[keep], z[keep], k[keep], points, config, factors)
     cost0 = problem.cost(problem.x0, config)
     if config.solver == "lm":
         x, iterations, reason = _levenberg_marquardt(problem, config)

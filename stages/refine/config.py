@@ -26,6 +26,7 @@ class BundleConfig:
     min_track_length: int = 2  # observations a track needs inside a window to take part
     solver: str = "lm"  # one of SOLVERS
     function_tolerance: float = 1e-6  # stop when an accepted step lowers the cost by less than this fraction
+    factor_loss_scale: float = 3.0  # where the robust loss bends for relative-pose factors (whitened norm)
 
     def __post_init__(self) -> None:
         if self.window < 2:
@@ -101,6 +102,29 @@ class JointConfig:
         return np.array([rot] * 3 + [trans] * 3 + [scale, dt])
 
 
+@dataclass(frozen=True)
+class OdometryConfig:
+    """Settings of :func:`stages.refine.odometry.dense_odometry` (see its module docstring)."""
+
+    gaps: tuple[int, ...] = (1, 2)  # odometry between registered frames this many registered frames apart
+    iterations_per_level: tuple[int, ...] = (10, 5, 3)  # coarse to fine; it starts from the synchronized poses
+    max_depth_diff_m: float = 0.07  # correspondence threshold of the depth term
+    min_depth_m: float = 0.2
+    max_depth_m: float = 4.0
+    max_width: int = 320  # wider images are aligned as block means (640 x 480: 2 x 2), 4x less work; 0 = never
+    min_overlap: float = 0.3  # share of the source's valid depth pixels that must support the alignment
+    max_change_m: float = 0.05  # a result that moves the synchronized relative pose further is refused
+    max_change_deg: float = 3.0
+    points_per_edge: float = 150.0  # an edge weighs as this many independent points ... (docs/refinement.md)
+    sigma_m: float = 0.01  # ... of this noise
+
+    def __post_init__(self) -> None:
+        if not self.gaps or min(self.gaps) < 1 or not self.iterations_per_level:
+            raise ValueError("odometry gaps must be >= 1 and iterations_per_level non-empty")
+        if self.points_per_edge <= 0 or self.sigma_m <= 0 or not 0 <= self.min_overlap <= 1:
+            raise ValueError("points_per_edge and sigma_m must be > 0, min_overlap in [0, 1]")
+
+
 @dataclass
 class RefineConfig:
     """method: ``bundle`` or ``none``; holdout_fraction of the tracks scores the result; min_gain: the
@@ -110,14 +134,16 @@ class RefineConfig:
 
     Defaults chosen on the accuracy benchmark's 17 synthetic sequences and the real TUM sample together
     (docs/refinement.md): windows of 200 frames (40-frame windows held too many frames fixed), a Cauchy
-    loss, and the two-sided check with ``min_gain`` 0: the refined poses are kept unless either held-aside
-    error rises. (A 2% gain was required while the tracks lost most observations and the bundle adjustment
-    was worse than the synchronized poses on most sequences; with full tracks it is better on 16 of 18.)"""
+    loss, dense RGB-D odometry between neighbours as relative-pose factors, and the two-sided check with
+    ``min_gain`` -0.01: the refined poses are kept unless either held-aside error rises by more than 1%.
+    (The odometry pulls the poses a little away from the tracks' own optimum, which moves their held-aside
+    errors by a few tenths of a percent either way while the ATE drops by a quarter; a 2% gain was required
+    while the tracks lost most observations.)"""
 
     method: str = "bundle"
     bundle: BundleConfig = field(default_factory=_refine_bundle)
     holdout_fraction: float = 0.15
-    min_gain: float = 0.0  # 0: kept unless a held-aside error rises (docs/refinement.md, "Tracks")
+    min_gain: float = -0.01  # kept unless a held-aside error rises by more than 1% (docs/refinement.md)
     check: str = "both"
     max_step_change_m: float = 0.05  # between consecutive registered frames: the refinement may change the
     max_step_change_ratio: float = 0.5  # relative translation by at most this (+ this share of the step)
@@ -127,6 +153,8 @@ class RefineConfig:
     # step guard, does not raise the depth-free held-aside error by more than joint_pixel_tolerance (relative)
     # and lowers the dense depth residual of the kept candidate by joint_min_gain, consistently over frame
     # pairs (paired t statistic <= -joint_min_t).
+    odometry_enabled: bool = True  # dense RGB-D odometry factors in the bundle adjustment (stages.refine.odometry)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
     joint_enabled: bool = True
     joint: JointConfig = field(default_factory=JointConfig)
     joint_pixel_tolerance: float = 0.05

@@ -1,9 +1,10 @@
 """The refine stage for one sequence: bundle adjustment over feature tracks, kept only when it helps.
 
-Tracks come from the inlier matches of the final (GART) registrations. A share of whole tracks is held
-aside; the bundle adjustment never sees them, and the refined poses are kept only when they lower the
-held-aside error (depth-lifted points reprojected into the other frames of their track) by at least
-``min_gain``. Frames the synchronization did not register keep their interpolated poses, re-interpolated
+Tracks come from the inlier matches of the final (GART) registrations; dense RGB-D odometry between
+neighbouring registered frames adds relative-pose factors (:mod:`stages.refine.odometry`). A share of whole
+tracks is held aside; the bundle adjustment never sees them, and the refined poses are kept unless they
+raise a held-aside error (depth-lifted points reprojected into the other frames of their track, and the
+held-aside tracks triangulated from their pixels alone) by more than ``-min_gain``. Frames the synchronization did not register keep their interpolated poses, re-interpolated
 between the refined neighbours.
 """
 
@@ -26,6 +27,7 @@ from .config import RefineConfig  # defined there (no scipy); re-exported
 from .consistency import pair_residuals
 from .holdout import holdout_error, holdout_triangulation_error, split_holdout
 from .joint import Calibration, JointConfig, dense_frame, depth_trajectory, joint_adjust, undistort_depth
+from .odometry import dense_odometry
 from .tracks import build_tracks
 
 log = logging.getLogger("syncpose.refine")
@@ -91,8 +93,11 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
 
     fixed = ~registered
     fixed[int(np.flatnonzero(registered)[0])] = True  # the first registered frame holds the gauge
+    factors = None
+    if frames is not None and config.odometry_enabled:
+        factors = dense_odometry(frames, world_from_cam, registered, config.odometry)
     sparse = _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score, fixed,
-                               config)
+                               config, factors)
     if frames is None or not config.joint_enabled:
         return sparse
     return _joint_candidate(sparse, world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score,
@@ -100,10 +105,11 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
 
 
 def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score, fixed,
-                      config: RefineConfig) -> RefineOutcome:
+                      config: RefineConfig, factors=None) -> RefineOutcome:  # noqa: ANN001
     """The sparse bundle adjustment, kept over the synchronized poses when the held-aside checks drop."""
     before = score(world_from_cam)
-    result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=config.bundle)
+    result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=config.bundle,
+                           pose_factors=factors)
     refined = result.world_from_cam
     if not np.isfinite(refined[registered]).all():
         log.warning("bundle adjustment produced non-finite poses; kept the synchronized ones")
@@ -118,10 +124,13 @@ def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train,
     keep = bool(used.any()) and bool(np.all(after[used] < before[used] * (1.0 - config.min_gain)))
     first = int(np.flatnonzero(used)[0]) if used.any() else 0
     gain = float(before[first] / after[first]) if used.any() and after[first] > 0 else None
-    log.info("bundle adjustment: held-aside error (pixels, depth) %s -> %s px (%s), %d tracks, %.1f s",
+    if gain is not None and not np.isfinite(gain):  # a degenerate score (e.g. a camera that never moved)
+        gain = None
+    odometry = f" with {len(factors)} dense odometry factors" if factors is not None else ""
+    log.info("bundle adjustment%s: held-aside error (pixels, depth) %s -> %s px (%s), %d tracks, %.1f s", odometry,
              np.round(before, 3), np.round(after, 3), "kept" if keep else "not kept", result.num_tracks, result.seconds)
     why = (f"held-aside error (pixels, depth) {np.round(before, 3).tolist()} -> {np.round(after, 3).tolist()} px: "
-           f"bundle {'kept' if keep else 'not kept'}")
+           f"bundle{odometry} {'kept' if keep else 'not kept'}")
     return RefineOutcome(refined if keep else world_from_cam, "bundle" if keep else "none", gain,
                          float(before[first]), float(after[first]), why)
 

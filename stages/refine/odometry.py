@@ -1,0 +1,235 @@
+"""Dense RGB-D odometry between nearby frames, as relative-pose factors for the bundle adjustment.
+
+Keypoints lifted by depth use a few hundred pixels per frame; the depth and intensity of every pixel hold
+more. Open3D's RGB-D odometry (``compute_rgbd_odometry`` with the hybrid term: photometric plus depth,
+coarse to fine) aligns two frames on all their pixels. Here it runs between registered frames ``gaps``
+apart, *started from the synchronized relative pose* (so it only has to refine it), and each result becomes
+a :class:`~stages.refine.pose_factors.PoseFactors` edge that the bundle adjustment optimises together with
+the reprojection and depth terms of the tracks: the tracks carry the wide baselines and loops, the
+odometry the precision between neighbours.
+
+Gating (a dense alignment can slide into a wrong minimum on texture-poor or repetitive views): a result is
+used only when Open3D reports success, at least ``min_overlap`` of the source's valid depth pixels support
+it, and it moves the synchronized relative pose by at most ``max_change_m`` / ``max_change_deg``.
+
+Weight: Open3D's information matrix sums the point-to-point Jacobians of its N correspondences (unit noise,
+independent points). Neighbouring pixels share their errors (surface, calibration, rolling shutter), so an
+edge is counted as ``points_per_edge`` independent points of noise ``sigma_m``:
+information * points_per_edge / (N sigma_m^2).
+
+Cost: images wider than ``max_width`` are aligned as block means (640 x 480 as 320 x 240: 4x less work; on the
+TUM sample the bundle with either gave the same ATE, 1.81 vs 1.82 cm). Pairs are aligned in batches on the
+unit's CPU budget (:func:`stages.common.cpus.cpu_budget`) of threads: Open3D releases the GIL. Its results
+are rounded through float32 (:func:`_rounded`), because its OpenMP reductions change their last bits from
+run to run.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from stages.common.cpus import cpu_budget
+from stages.common.errors import InputError
+from stages.common.rgbd import Camera, load_depth, load_grey
+
+from .config import OdometryConfig
+from .pose_factors import PoseFactors
+
+log = logging.getLogger("syncpose.refine")
+
+
+class _RGBDImages:
+    """Frames as Open3D RGB-D images (grey + metric depth), undistorted to the pinhole model where the camera
+    has distortion; the last few are cached (each frame is used by the next ``max(gaps)`` frames)."""
+
+    def __init__(self, frames: list[dict[str, Any]], config: OdometryConfig, keep: int) -> None:
+        self.frames, self.config, self.keep = frames, config, keep
+        self.cache: OrderedDict[int, tuple[Any, int] | None] = OrderedDict()
+        self.maps: dict[Camera, Any] = {}
+
+    def camera(self, f: int) -> Camera:
+        return Camera.from_row(self.frames[f])
+
+    def _undistort(self, camera: Camera) -> Callable[[np.ndarray, int], np.ndarray] | None:
+        import cv2
+
+        if camera.distortion is None:
+            return None
+        if camera not in self.maps:
+            self.maps[camera] = cv2.initUndistortRectifyMap(camera.matrix, np.asarray(camera.distortion), None,
+                                                            camera.matrix, (camera.width, camera.height),
+                                                            cv2.CV_32FC1)
+        maps = self.maps[camera]
+        return lambda image, interpolation: cv2.remap(image, *maps, interpolation=interpolation)
+
+    def read(self, f: int) -> tuple[Any, int] | None:
+        """(Open3D RGBDImage, number of valid depth pixels) of frame f, or None when it cannot be read. Touches
+        no shared state, so frames can be read on several threads (OpenCV's decoding releases the GIL)."""
+        import cv2
+        import open3d as o3d
+
+        try:
+            grey, depth = load_grey(self.frames[f]), load_depth(self.frames[f])
+        except InputError as exc:
+            log.warning("dense odometry: %s; frame %d gets no odometry", exc, f)
+            return None
+        undistort = self._undistort(self.camera(f))
+        if undistort is not None:
+            grey = undistort(grey, cv2.INTER_LINEAR)
+            depth = undistort(depth, cv2.INTER_NEAREST)
+        depth = np.where((depth > self.config.min_depth_m) & (depth < self.config.max_depth_m), depth, 0.0)
+        step = decimation(self.camera(f).width, self.config.max_width)
+        if step > 1:
+            grey, depth = _block_mean(grey.astype(np.float32), step).astype(np.uint8), _block_depth(depth, step)
+        image = o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray(grey)),
+            o3d.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),
+            depth_scale=1.0, depth_trunc=self.config.max_depth_m, convert_rgb_to_intensity=True)
+        return image, int(np.count_nonzero(depth))
+
+    def load(self, wanted: np.ndarray, pool: ThreadPoolExecutor) -> None:
+        """Make frames ``wanted`` [K] available in ``cache`` (reading the missing ones on ``pool``), dropping the
+        oldest beyond ``keep``."""
+        missing = [int(f) for f in wanted if int(f) not in self.cache]
+        for f in missing:  # undistortion maps are built here, once per camera, not on the threads
+            self._undistort(self.camera(f))
+        for f, item in zip(missing, pool.map(self.read, missing)):
+            self.cache[f] = item
+        for f in wanted:
+            self.cache.move_to_end(int(f))
+        while len(self.cache) > self.keep:
+            self.cache.popitem(last=False)
+
+
+def decimation(width: int, max_width: int) -> int:
+    """The integer factor that brings an image ``width`` pixels wide to at most ``max_width`` (0: never)."""
+    return max(1, -(-width // max_width)) if max_width > 0 else 1
+
+
+def decimated_intrinsics(camera: Camera, step: int) -> tuple[int, int, float, float, float, float]:
+    """(width, height, fx, fy, cx, cy) of ``step`` x ``step`` block means: block (r, c) is centred on the full
+    pixel (step r + (step - 1) / 2, step c + ...), pixel (0, 0) being the centre of the top-left pixel."""
+    return (camera.width // step, camera.height // step, camera.fx / step, camera.fy / step,
+            (camera.cx - (step - 1) / 2) / step, (camera.cy - (step - 1) / 2) / step)
+
+
+def _block_mean(image: np.ndarray, step: int) -> np.ndarray:
+    """[H x W] -> [H/step x W/step] means of step x step blocks (a partial last row/column is dropped)."""
+    h, w = image.shape[0] // step, image.shape[1] // step
+    return image[: h * step, : w * step].reshape(h, step, w, step).mean(axis=(1, 3))
+
+
+def _block_depth(depth: np.ndarray, step: int) -> np.ndarray:
+    """Block means of a depth map where the whole block is valid and flat (spread within 5% of its depth),
+    else 0: averaging across a depth edge would invent points between the surfaces."""
+    h, w = depth.shape[0] // step, depth.shape[1] // step
+    blocks = depth[: h * step, : w * step].reshape(h, step, w, step)
+    lo, hi = blocks.min(axis=(1, 3)), blocks.max(axis=(1, 3))
+    return np.where((lo > 0) & (hi - lo <= 0.05 * lo), blocks.mean(axis=(1, 3)), 0.0).astype(np.float32)
+
+
+def _rotation_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _rounded(trans: np.ndarray, info: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """trans [4 x 4] and info [6 x 6] rounded through float32 (1e-9 m and rad at these sizes): Open3D sums
+    its normal equations in OpenMP reductions whose order can change from run to run, which moves the last bits
+    of its result; rounding keeps a resumed run equal to a clean one."""
+    from scipy.spatial.transform import Rotation
+
+    rotvec = Rotation.from_matrix(trans[:3, :3]).as_rotvec().astype(np.float32).astype(np.float64)
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    out[:3, 3] = trans[:3, 3].astype(np.float32)
+    return out, info.astype(np.float32).astype(np.float64)
+
+
+def odometry_pairs(registered: np.ndarray, gaps: tuple[int, ...]) -> np.ndarray:
+    """[E x 2] (a, b) pairs of registered frames ``gap`` registered frames apart, for each gap, in frame order."""
+    idx = np.flatnonzero(registered)
+    pairs = [np.stack([idx[:-g], idx[g:]], 1) for g in gaps if 0 < g < len(idx)]
+    if not pairs:
+        return np.zeros((0, 2), dtype=np.int64)
+    out = np.concatenate(pairs)
+    return out[np.lexsort((out[:, 0], out[:, 1]))]
+
+
+def dense_odometry(frames: list[dict[str, Any]], world_from_cam: np.ndarray, registered: np.ndarray,
+                   config: OdometryConfig) -> PoseFactors:
+    """Relative-pose factors from dense RGB-D odometry (module docstring).
+
+    frames: the rows of the frames manifest; world_from_cam: [N x 4 x 4] the starting poses (synchronized);
+    registered: [N] bool (unregistered frames get no odometry). Frames whose image or depth cannot be read
+    get no factors (logged)."""
+    import open3d as o3d
+
+    start = time.perf_counter()
+    odometry = o3d.pipelines.odometry
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    option = odometry.OdometryOption(iteration_number_per_pyramid_level=o3d.utility.IntVector(
+        list(config.iterations_per_level)), depth_diff_max=config.max_depth_diff_m, depth_min=config.min_depth_m,
+        depth_max=config.max_depth_m)
+    jacobian = odometry.RGBDOdometryJacobianFromHybridTerm()
+    pairs = odometry_pairs(registered, config.gaps)
+    workers = cpu_budget()
+    batch = 16 * workers  # pairs aligned together; they touch about batch / len(gaps) + max(gaps) frames
+    images = _RGBDImages(frames, config, keep=batch + 2 * max(config.gaps) + 2)
+    intrinsic: dict[Camera, Any] = {}
+    cam_from_world = np.linalg.inv(world_from_cam)
+
+    def align(pair: np.ndarray) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, int] | None:
+        """Open3D's odometry for one pair (it releases the GIL: the batch's threads run in parallel)."""
+        a, b = int(pair[0]), int(pair[1])
+        source, target = images.cache.get(a), images.cache.get(b)
+        if source is None or target is None:
+            return None
+        init = cam_from_world[b] @ world_from_cam[a]  # cam_b_from_cam_a
+        ok, trans, info = odometry.compute_rgbd_odometry(source[0], target[0], intrinsic[images.camera(a)], init,
+                                                         jacobian, option)
+        return ok, init, np.asarray(trans), np.asarray(info), source[1]
+
+    a_out, b_out, meas, info_out = [], [], [], []
+    refused = {"failed": 0, "overlap": 0, "moved": 0}
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for lo in range(0, len(pairs), batch):
+            chunk = pairs[lo : lo + batch]
+            images.load(np.unique(chunk), pool)
+            for f in np.unique(chunk):
+                camera = images.camera(int(f))
+                if camera not in intrinsic:
+                    intrinsic[camera] = o3d.camera.PinholeCameraIntrinsic(
+                        *decimated_intrinsics(camera, decimation(camera.width, config.max_width)))
+            for (a, b), result in zip(chunk, pool.map(align, chunk)):
+                if result is None:
+                    continue
+                ok, init, trans, info, valid = result
+                n = float(info[5, 5])  # the number of correspondences
+                if not ok or n <= 0 or not np.isfinite(trans).all():
+                    refused["failed"] += 1
+                    continue
+                if n < config.min_overlap * valid:
+                    refused["overlap"] += 1
+                    continue
+                change = np.linalg.inv(init) @ trans
+                if (np.linalg.norm(change[:3, 3]) > config.max_change_m
+                        or _rotation_deg(change[:3, :3]) > config.max_change_deg):
+                    refused["moved"] += 1
+                    continue
+                trans, info = _rounded(trans, info)
+                a_out.append(a)
+                b_out.append(b)
+                meas.append(trans)
+                info_out.append(info * (config.points_per_edge / (n * config.sigma_m**2)))
+    factors = (PoseFactors(np.array(a_out), np.array(b_out), np.array(meas), np.array(info_out)) if a_out
+               else PoseFactors.empty())
+    log.info("dense odometry: %d of %d pairs kept (refused: %s) in %.1f s", len(factors), len(pairs), refused,
+             time.perf_counter() - start)
+    return factors
