@@ -8,6 +8,7 @@ fx fy cx cy would have seen them.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -65,6 +66,16 @@ class Camera:
         x = (pixels[:, 0] - self.cx) / self.fx
         y = (pixels[:, 1] - self.cy) / self.fy
         return np.stack([x * depth, y * depth, depth], axis=1)
+
+
+@functools.lru_cache(maxsize=16)
+def undistortion_maps(camera: Camera) -> tuple[np.ndarray, np.ndarray] | None:
+    """(map_x, map_y) [H x W] float32 for ``cv2.remap`` from ``camera``'s distorted image to the ideal pinhole
+    grid with the same intrinsics, or None when it has no distortion. Built once per camera model."""
+    if camera.distortion is None:
+        return None
+    return cv2.initUndistortRectifyMap(camera.matrix, np.asarray(camera.distortion), None, camera.matrix,
+                                       (camera.width, camera.height), cv2.CV_32FC1)
 
 
 def _read(path: str, flags: int, what: str) -> np.ndarray:

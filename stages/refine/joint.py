@@ -197,12 +197,14 @@ def dense_frame(depth: np.ndarray, intrinsics: np.ndarray, config: JointConfig,
 def undistort_depth(camera) -> Callable[[np.ndarray], np.ndarray]:  # noqa: ANN001 - stages.common.rgbd.Camera
     """A function mapping a depth map taken through ``camera``'s lens distortion to its ideal pinhole grid
     (nearest neighbour: depths are never blended across edges); identity when there is no distortion."""
-    if camera.distortion is None:
+    from stages.common.rgbd import undistortion_maps
+
+    maps = undistortion_maps(camera)
+    if maps is None:
         return lambda depth: depth
     import cv2
 
-    map_x, map_y = cv2.initUndistortRectifyMap(camera.matrix, np.asarray(camera.distortion), None, camera.matrix,
-                                               (camera.width, camera.height), cv2.CV_32FC1)
+    map_x, map_y = maps
     return lambda depth: cv2.remap(np.asarray(depth, dtype=np.float32), map_x, map_y, cv2.INTER_NEAREST).astype(
         np.float64)
 

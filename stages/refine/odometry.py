@@ -30,14 +30,14 @@ import logging
 import time
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from stages.common.cpus import cpu_budget
 from stages.common.errors import InputError
-from stages.common.rgbd import Camera, load_depth, load_grey
+from stages.common.rgbd import Camera, load_depth, load_grey, undistortion_maps
+from stages.evaluate.metrics import rotation_angle
 
 from .config import OdometryConfig
 from .pose_factors import PoseFactors
@@ -52,22 +52,9 @@ class _RGBDImages:
     def __init__(self, frames: list[dict[str, Any]], config: OdometryConfig, keep: int) -> None:
         self.frames, self.config, self.keep = frames, config, keep
         self.cache: OrderedDict[int, tuple[Any, int] | None] = OrderedDict()
-        self.maps: dict[Camera, Any] = {}
 
     def camera(self, f: int) -> Camera:
         return Camera.from_row(self.frames[f])
-
-    def _undistort(self, camera: Camera) -> Callable[[np.ndarray, int], np.ndarray] | None:
-        import cv2
-
-        if camera.distortion is None:
-            return None
-        if camera not in self.maps:
-            self.maps[camera] = cv2.initUndistortRectifyMap(camera.matrix, np.asarray(camera.distortion), None,
-                                                            camera.matrix, (camera.width, camera.height),
-                                                            cv2.CV_32FC1)
-        maps = self.maps[camera]
-        return lambda image, interpolation: cv2.remap(image, *maps, interpolation=interpolation)
 
     def read(self, f: int) -> tuple[Any, int] | None:
         """(Open3D RGBDImage, number of valid depth pixels) of frame f, or None when it cannot be read. Touches
@@ -80,10 +67,10 @@ class _RGBDImages:
         except InputError as exc:
             log.warning("dense odometry: %s; frame %d gets no odometry", exc, f)
             return None
-        undistort = self._undistort(self.camera(f))
-        if undistort is not None:
-            grey = undistort(grey, cv2.INTER_LINEAR)
-            depth = undistort(depth, cv2.INTER_NEAREST)
+        maps = undistortion_maps(self.camera(f))
+        if maps is not None:
+            grey = cv2.remap(grey, *maps, interpolation=cv2.INTER_LINEAR)
+            depth = cv2.remap(depth, *maps, interpolation=cv2.INTER_NEAREST)
         depth = np.where((depth > self.config.min_depth_m) & (depth < self.config.max_depth_m), depth, 0.0)
         step = decimation(self.camera(f).width, self.config.max_width)
         if step > 1:
@@ -98,8 +85,6 @@ class _RGBDImages:
         """Make frames ``wanted`` [K] available in ``cache`` (reading the missing ones on ``pool``), dropping the
         oldest beyond ``keep``."""
         missing = [int(f) for f in wanted if int(f) not in self.cache]
-        for f in missing:  # undistortion maps are built here, once per camera, not on the threads
-            self._undistort(self.camera(f))
         for f, item in zip(missing, pool.map(self.read, missing)):
             self.cache[f] = item
         for f in wanted:
@@ -133,10 +118,6 @@ def _block_depth(depth: np.ndarray, step: int) -> np.ndarray:
     blocks = depth[: h * step, : w * step].reshape(h, step, w, step)
     lo, hi = blocks.min(axis=(1, 3)), blocks.max(axis=(1, 3))
     return np.where((lo > 0) & (hi - lo <= 0.05 * lo), blocks.mean(axis=(1, 3)), 0.0).astype(np.float32)
-
-
-def _rotation_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def _rounded(trans: np.ndarray, info: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -220,7 +201,7 @@ def dense_odometry(frames: list[dict[str, Any]], world_from_cam: np.ndarray, reg
                     continue
                 change = np.linalg.inv(init) @ trans
                 if (np.linalg.norm(change[:3, 3]) > config.max_change_m
-                        or _rotation_deg(change[:3, :3]) > config.max_change_deg):
+                        or np.degrees(rotation_angle(change[None, :3, :3])[0]) > config.max_change_deg):
                     refused["moved"] += 1
                     continue
                 trans, info = _rounded(trans, info)

@@ -4,8 +4,9 @@ Tracks come from the inlier matches of the final (GART) registrations; dense RGB
 neighbouring registered frames adds relative-pose factors (:mod:`stages.refine.odometry`). A share of whole
 tracks is held aside; the bundle adjustment never sees them, and the refined poses are kept unless they
 raise a held-aside error (depth-lifted points reprojected into the other frames of their track, and the
-held-aside tracks triangulated from their pixels alone) by more than ``-min_gain``. Frames the synchronization did not register keep their interpolated poses, re-interpolated
-between the refined neighbours.
+held-aside tracks triangulated from their pixels alone) by more than ``-min_gain``. Frames the
+synchronization did not register keep their interpolated poses, re-interpolated between the refined
+neighbours.
 """
 
 from __future__ import annotations
@@ -106,7 +107,8 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
 
 def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score, fixed,
                       config: RefineConfig, factors=None) -> RefineOutcome:  # noqa: ANN001
-    """The sparse bundle adjustment, kept over the synchronized poses when the held-aside checks drop."""
+    """The sparse bundle adjustment (with the odometry ``factors`` when given), kept over the synchronized poses
+    unless a held-aside error rises by more than ``-min_gain``."""
     before = score(world_from_cam)
     result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=config.bundle,
                            pose_factors=factors)

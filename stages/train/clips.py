@@ -18,7 +18,7 @@ import torch
 
 from manifests import column_to_matrices
 from stages.common import InputError
-from stages.common.rgbd import Camera, load_colour, load_depth
+from stages.common.rgbd import Camera, load_colour, load_depth, undistortion_maps
 
 #: Columns of a frames manifest a training clip reads (ground truth is not among them).
 CLIP_COLUMNS = ("sequence", "index", "rgb_path", "depth_path", "width", "height", "fx", "fy", "cx", "cy",
@@ -132,17 +132,9 @@ class ClipLoader:
                 self.rows[rows[0]["sequence"]] = rows
         self.cache_frames = cache_frames
         self._cache: OrderedDict[tuple[str, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
-        self._maps: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
     def lengths(self) -> dict[str, int]:
         return {name: len(rows) for name, rows in self.rows.items()}
-
-    def _undistort_maps(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-        key = (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, camera.distortion)
-        if key not in self._maps:
-            self._maps[key] = cv2.initUndistortRectifyMap(camera.matrix, np.asarray(camera.distortion), None,
-                                                          camera.matrix, (camera.width, camera.height), cv2.CV_32FC1)
-        return self._maps[key]
 
     def frame(self, sequence: str, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rgb [H x W x 3] float32 in [0, 1], depth [H x W] metres, K [3 x 3]) at the loader's resolution."""
@@ -158,7 +150,7 @@ class ClipLoader:
                              f"{depth.shape[1]}x{depth.shape[0]}) differs from the frames manifest's "
                              f"{camera.width}x{camera.height}")
         if camera.distortion is not None:
-            map_x, map_y = self._undistort_maps(camera)
+            map_x, map_y = undistortion_maps(camera)
             rgb = cv2.remap(rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
             depth = cv2.remap(depth, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
         h, w = self.resolution
