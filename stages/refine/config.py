@@ -115,14 +115,20 @@ class OdometryConfig:
     min_overlap: float = 0.3  # share of the source's valid depth pixels that must support the alignment
     max_change_m: float = 0.05  # a result that moves the synchronized relative pose further is refused
     max_change_deg: float = 3.0
-    points_per_edge: float = 150.0  # an edge weighs as this many independent points ... (docs/refinement.md)
-    sigma_m: float = 0.01  # ... of this noise
+    closure_ratio: float = 3.5  # per-axis noise of an edge = median triangle closure / this (0: fixed weights)
+    min_triangles: int = 10  # fewer closed triangles: the fixed weights below
+    min_noise_m: float = 2e-4  # the closure's noise estimate is clamped to [min_noise_m, max_noise_m]
+    max_noise_m: float = 5e-3
+    points_per_edge: float = 150.0  # fixed weights: an edge weighs as this many independent points ...
+    sigma_m: float = 0.01  # ... of this noise (docs/refinement.md)
 
     def __post_init__(self) -> None:
         if not self.gaps or min(self.gaps) < 1 or not self.iterations_per_level:
             raise ValueError("odometry gaps must be >= 1 and iterations_per_level non-empty")
         if self.points_per_edge <= 0 or self.sigma_m <= 0 or not 0 <= self.min_overlap <= 1:
             raise ValueError("points_per_edge and sigma_m must be > 0, min_overlap in [0, 1]")
+        if self.closure_ratio < 0 or not 0 < self.min_noise_m <= self.max_noise_m:
+            raise ValueError("closure_ratio must be >= 0 and 0 < min_noise_m <= max_noise_m")
 
 
 @dataclass

@@ -13,9 +13,18 @@ used only when Open3D reports success, at least ``min_overlap`` of the source's 
 it, and it moves the synchronized relative pose by at most ``max_change_m`` / ``max_change_deg``.
 
 Weight: Open3D's information matrix sums the point-to-point Jacobians of its N correspondences (unit noise,
-independent points). Neighbouring pixels share their errors (surface, calibration, rolling shutter), so an
-edge is counted as ``points_per_edge`` independent points of noise ``sigma_m``:
-information * points_per_edge / (N sigma_m^2).
+independent points), which gives each edge's shape, information / N. Its scale comes from the sequence
+itself (:func:`closure_noise`): with gaps 1 and 2, frames a, a+1, a+2 form a triangle of three edges whose
+composition should be the identity, so the median translation left over (the closure) measures how
+precise this sequence's odometry is, without ground truth. Each edge is scaled so that the median per-axis
+translation noise of the edges is ``closure / closure_ratio`` (clamped to [``min_noise_m``,
+``max_noise_m``]). On the accuracy benchmark's sequences the closure ranges from 0.3 mm (a long loop of
+slow motion) to 5 mm (repetitive and low texture on a real-like sensor), and the odometry's true per-edge
+error follows it (docs/refinement.md, "Odometry weights from triangle closure"): a fixed weight gave the
+precise sequences too little and the noisy ones too much. With fewer than ``min_triangles`` closed
+triangles an edge is counted as ``points_per_edge`` independent points of noise ``sigma_m`` instead:
+information * points_per_edge / (N sigma_m^2). The closure cannot see a bias that every edge shares (depth
+misregistered against colour, a depth scale): there the tracks' terms must carry the sequence.
 
 Cost: images wider than ``max_width`` are aligned as block means (640 x 480 as 320 x 240: 4x less work; on the
 TUM sample the bundle with either gave the same ATE, 1.81 vs 1.82 cm). Pairs are aligned in batches on the
@@ -208,9 +217,46 @@ def dense_odometry(frames: list[dict[str, Any]], world_from_cam: np.ndarray, reg
                 a_out.append(a)
                 b_out.append(b)
                 meas.append(trans)
-                info_out.append(info * (config.points_per_edge / (n * config.sigma_m**2)))
-    factors = (PoseFactors(np.array(a_out), np.array(b_out), np.array(meas), np.array(info_out)) if a_out
-               else PoseFactors.empty())
-    log.info("dense odometry: %d of %d pairs kept (refused: %s) in %.1f s", len(factors), len(pairs), refused,
+                info_out.append(info / n)
+    if not a_out:
+        log.info("dense odometry: none of %d pairs kept (refused: %s)", len(pairs), refused)
+        return PoseFactors.empty()
+    factors = weighted(PoseFactors(np.array(a_out), np.array(b_out), np.array(meas), np.array(info_out)), config)
+    log.info("dense odometry: %d of %d pairs kept (refused: %s), noise %s, in %.1f s", len(factors), len(pairs),
+             refused, "fixed" if factors.noise_m is None else f"{factors.noise_m * 1000:.2f} mm",
              time.perf_counter() - start)
     return factors
+
+
+def closure_noise(factors: PoseFactors) -> tuple[float | None, int]:
+    """(median translation closure in metres, number of triangles) over the triangles of the factors: edges
+    (x, y), (y, z) and (x, z) all present, the closure being the translation of M_xz^-1 M_yz M_xy (None when
+    there is no triangle)."""
+    index = {(int(x), int(y)): e for e, (x, y) in enumerate(zip(factors.a, factors.b))}
+    after: dict[int, list[int]] = {}
+    for x, y in index:
+        after.setdefault(x, []).append(y)
+    triangles = [(index[(x, y)], index[(y, z)], index[(x, z)])
+                 for x, ys in after.items() for y in ys for z in after.get(y, ()) if (x, z) in index]
+    if not triangles:
+        return None, 0
+    xy, yz, xz = (np.array(t) for t in zip(*triangles))
+    M = factors.cam_b_from_cam_a
+    closure = np.linalg.inv(M[xz]) @ M[yz] @ M[xy]
+    return float(np.median(np.linalg.norm(closure[:, :3, 3], axis=1))), len(triangles)
+
+
+def weighted(factors: PoseFactors, config: OdometryConfig) -> PoseFactors:
+    """``factors`` whose information holds each edge's shape (Open3D's information / N) scaled to this sequence's
+    noise (module docstring): the median per-axis translation noise of the edges becomes the triangle closure
+    / ``closure_ratio``, or, with fewer than ``min_triangles`` triangles, the fixed ``points_per_edge`` points
+    of noise ``sigma_m``."""
+    closure, triangles = closure_noise(factors) if config.closure_ratio > 0 else (None, 0)
+    if closure is None or triangles < config.min_triangles:
+        return PoseFactors(factors.a, factors.b, factors.cam_b_from_cam_a,
+                           factors.information * (config.points_per_edge / config.sigma_m**2))
+    noise = float(np.clip(closure / config.closure_ratio, config.min_noise_m, config.max_noise_m))
+    diagonal = np.diagonal(factors.information[:, 3:, 3:], axis1=1, axis2=2)  # [E x 3] translation information
+    unit = np.median(np.sqrt(1.0 / np.median(diagonal, axis=1)))  # the edges' median noise at unit scale
+    return PoseFactors(factors.a, factors.b, factors.cam_b_from_cam_a, factors.information * (unit / noise) ** 2,
+                       noise)

@@ -28,12 +28,14 @@ from scipy.spatial.transform import Rotation
 class PoseFactors:
     """a, b: [E] int frames; cam_b_from_cam_a: [E x 4 x 4]; information: [E x 6 x 6] symmetric positive
     definite, on r = (rotation vector, translation) of the left error (module docstring), already divided
-    by the noise (a residual of one sigma costs 1)."""
+    by the noise (a residual of one sigma costs 1). noise_m: the per-axis translation noise the information
+    was scaled to, where it was estimated from the data (None: fixed weights)."""
 
     a: np.ndarray
     b: np.ndarray
     cam_b_from_cam_a: np.ndarray
     information: np.ndarray
+    noise_m: float | None = None
 
     def __post_init__(self) -> None:
         self.a = np.asarray(self.a, dtype=np.int64).reshape(-1)
@@ -48,7 +50,8 @@ class PoseFactors:
         return len(self.a)
 
     def subset(self, keep: np.ndarray) -> PoseFactors:
-        return PoseFactors(self.a[keep], self.b[keep], self.cam_b_from_cam_a[keep], self.information[keep])
+        return PoseFactors(self.a[keep], self.b[keep], self.cam_b_from_cam_a[keep], self.information[keep],
+                           self.noise_m)
 
     @staticmethod
     def empty() -> PoseFactors:

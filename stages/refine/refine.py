@@ -128,7 +128,10 @@ def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train,
     gain = float(before[first] / after[first]) if used.any() and after[first] > 0 else None
     if gain is not None and not np.isfinite(gain):  # a degenerate score (e.g. a camera that never moved)
         gain = None
-    odometry = f" with {len(factors)} dense odometry factors" if factors is not None else ""
+    odometry = ""
+    if factors is not None:
+        noise = "" if factors.noise_m is None else f" (noise {factors.noise_m * 1000:.2f} mm from their closure)"
+        odometry = f" with {len(factors)} dense odometry factors{noise}"
     log.info("bundle adjustment%s: held-aside error (pixels, depth) %s -> %s px (%s), %d tracks, %.1f s", odometry,
              np.round(before, 3), np.round(after, 3), "kept" if keep else "not kept", result.num_tracks, result.seconds)
     why = (f"held-aside error (pixels, depth) {np.round(before, 3).tolist()} -> {np.round(after, 3).tolist()} px: "

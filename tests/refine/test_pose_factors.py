@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from stages.ingest import IngestConfig, SequenceRef, ingest_sequence
 from stages.refine import BundleConfig, bundle_adjust
 from stages.refine.config import OdometryConfig
-from stages.refine.odometry import dense_odometry, odometry_pairs
+from stages.refine.odometry import closure_noise, dense_odometry, odometry_pairs, weighted
 from stages.refine.pose_factors import PoseFactors, adjoint, left_errors
 from stages.synth import family_config, write_sequence
 
@@ -105,6 +105,39 @@ def test_factors_need_the_lm_solver_and_consistent_shapes() -> None:
     with pytest.raises(ValueError, match="outside"):
         bundle_adjust(scene.world_from_cam, scene.intrinsics, scene.tracks, scene.pixels, scene.depths,
                       pose_factors=PoseFactors([0], [6], np.eye(4)[None], np.eye(6)[None]))
+
+
+def _chain(world_from_cam: np.ndarray, sigma_m: float, rng: np.random.Generator, gaps=(1, 2)) -> PoseFactors:
+    """Factors at each gap, their information being an edge's shape only (as Open3D's divided by its N)."""
+    parts = [_relative_factors(world_from_cam, 0.005, sigma_m, rng, gap=g) for g in gaps]
+    info = np.concatenate([p.information for p in parts]) * sigma_m**2 * 1e-3  # any scale: weighted() sets it
+    return PoseFactors(np.concatenate([p.a for p in parts]), np.concatenate([p.b for p in parts]),
+                       np.concatenate([p.cam_b_from_cam_a for p in parts]), info)
+
+
+def test_the_odometry_weight_follows_the_noise_its_triangles_leave_over() -> None:
+    world_from_cam = make_scene(n=40, num_points=50, seed=1).world_from_cam
+    config = OdometryConfig()
+    noise = {}
+    for sigma in (0.0005, 0.002):
+        factors = _chain(world_from_cam, sigma, np.random.default_rng(7))
+        closure, triangles = closure_noise(factors)
+        assert triangles == 38  # (x, x + 1, x + 2) for x = 0..37
+        out = weighted(factors, config)
+        # three edges of sigma per axis leave a closure of about 2.7 sigma (median): noise ~ 0.76 sigma
+        assert 0.5 * sigma < out.noise_m < 1.1 * sigma, (sigma, out.noise_m)
+        per_axis = np.sqrt(1.0 / np.diagonal(out.information[:, 3:, 3:], axis1=1, axis2=2))
+        np.testing.assert_allclose(np.median(per_axis), out.noise_m, rtol=1e-6)
+        noise[sigma] = out.noise_m
+    assert 3.0 < noise[0.002] / noise[0.0005] < 5.0
+    exact = weighted(_chain(world_from_cam, 1e-9, np.random.default_rng(7)), config)
+    assert exact.noise_m == config.min_noise_m  # clamped: a perfect closure does not make an edge infinitely sure
+    # without triangles (one gap) the fixed weights: points_per_edge points of noise sigma_m
+    single = _chain(world_from_cam, 0.001, np.random.default_rng(7), gaps=(1,))
+    assert closure_noise(single) == (None, 0)
+    fixed = weighted(single, config)
+    assert fixed.noise_m is None
+    np.testing.assert_allclose(fixed.information, single.information * config.points_per_edge / config.sigma_m**2)
 
 
 def test_odometry_pairs_follow_the_registered_frames() -> None:
