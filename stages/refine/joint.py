@@ -496,7 +496,6 @@ class _Window:
     def solve(self) -> tuple[float, float, int, int]:
         """Minimise; returns (initial cost, final cost, iterations, dense residuals of the last association)."""
         nf, T, F = self.nf, len(self.X), self.F
-        fi = self.free_index
         pt = self.obs_point
         lam, nu = 1e-4, 2.0
         eps = 1e-6

@@ -225,7 +225,7 @@ def synchronize_sequence(store: FeatureStore, timestamps: np.ndarray, cameras: n
     """
     n = store.num_frames
     solution = solve(n, Graph.from_registrations(regs), config)
-    loops_proposed = loops_accepted = 0
+    loops_proposed = 0
     candidates = {(r.i, r.j): k for r, k in zip(regs, kinds)}
     if n >= config.loop_min_frames and solution.registered.sum() >= 2:
         loops = pose_loop_candidates(solution.world_from_cam, solution.registered, set(candidates), config)
@@ -235,7 +235,7 @@ def synchronize_sequence(store: FeatureStore, timestamps: np.ndarray, cameras: n
             # Proposed from the poses, so matched the GART way straight away (and not again below).
             lam = config.gart_schedule[0] if config.gart_schedule else 0.0
             new = register_pairs(store, loops, registration, solution.world_from_cam, lam, seed=seed + 7)
-            loops_proposed, loops_accepted = len(new), sum(r.accepted for r in new)
+            loops_proposed = len(new)
             regs = regs + new
             kinds = kinds + ["loop"] * len(new)
             solution = solve(n, Graph.from_registrations(regs), config)

@@ -228,7 +228,6 @@ def train_descriptor(descriptors: np.ndarray, positives: Positives, out_dir: Pat
     With ``validation`` positives (with ``ranges``), the best-scoring model (:func:`matching_score`) is kept."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    state_path, ckpt_path = out_dir / "state.pt", out_dir / "checkpoint.pt"
     threads_before = torch.get_num_threads()
     if config.threads is not None:
         torch.set_num_threads(config.threads)
