@@ -356,19 +356,19 @@ def _add_factor_terms(problem: _WindowProblem, x: np.ndarray, config: BundleConf
     f = problem.factors
     r = problem.factor_residuals(x)
     _, w = _rho(np.sum(r**2, 1), config.loss, config.factor_loss_scale)
-    idx = problem.free_index
-    for frame, J in ((f.a, problem.factor_Ja), (f.b, problem.factor_Jb)):
+    idx, nf = problem.free_index, problem.num_free
+    H_blocks, g_blocks = Hpp.view(), gp.view()
+    H_blocks.shape, g_blocks.shape = (nf, 6, nf, 6), (nf, 6)  # views (raises rather than copy): written in place
+    ends = ((f.a, problem.factor_Ja), (f.b, problem.factor_Jb))
+    for frame, J in ends:
         ok = problem.free[frame]
-        for e in np.flatnonzero(ok):
-            i = 6 * idx[frame[e]]
-            gp[i : i + 6] += w[e] * J[e].T @ r[e]
-    for fr1, J1 in ((f.a, problem.factor_Ja), (f.b, problem.factor_Jb)):
-        for fr2, J2 in ((f.a, problem.factor_Ja), (f.b, problem.factor_Jb)):
+        weighted_JT = w[ok, None, None] * np.swapaxes(J[ok], 1, 2)  # w J^T [E' x 6 x 6]
+        np.add.at(g_blocks, idx[frame[ok]], (weighted_JT @ r[ok][:, :, None])[:, :, 0])
+    for fr1, J1 in ends:
+        for fr2, J2 in ends:
             ok = problem.free[fr1] & problem.free[fr2]
-            blocks = w[:, None, None] * np.einsum("eri,erj->eij", J1, J2)
-            for e in np.flatnonzero(ok):
-                i, j = 6 * idx[fr1[e]], 6 * idx[fr2[e]]
-                Hpp[i : i + 6, j : j + 6] += blocks[e]
+            blocks = w[ok, None, None] * np.einsum("eri,erj->eij", J1[ok], J2[ok])
+            np.add.at(H_blocks, (idx[fr1[ok]], slice(None), idx[fr2[ok]], slice(None)), blocks)
 
 
 def _block_diag_sparse(blocks: np.ndarray) -> csr_matrix:
