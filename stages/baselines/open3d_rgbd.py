@@ -39,17 +39,14 @@ class _Images:
     KEEP = 2
 
     def __init__(self, seq: SequenceFrames, depth_max_m: float) -> None:
-        import cv2
         import open3d as o3d
+
+        from stages.common.rgbd import Camera, undistortion_maps
 
         self.seq = seq
         self.depth_max = depth_max_m
         self.intrinsic = o3d.camera.PinholeCameraIntrinsic(seq.width, seq.height, seq.fx, seq.fy, seq.cx, seq.cy)
-        self.maps = None
-        if seq.distortion is not None:
-            K = seq.K
-            self.maps = cv2.initUndistortRectifyMap(K, np.array(seq.distortion), None, K, (seq.width, seq.height),
-                                                    cv2.CV_32FC1)
+        self.maps = undistortion_maps(Camera(seq.width, seq.height, seq.fx, seq.fy, seq.cx, seq.cy, seq.distortion))
         self.cache: dict[int, Any] = {}
 
     def arrays(self, i: int) -> tuple[np.ndarray, np.ndarray]:

@@ -164,18 +164,15 @@ def choose_joint(pixel_kept: float, pixel_joint: float, joint_residuals: np.ndar
 
 def _dense_frames(frames: list[dict[str, Any]], config: JointConfig):  # noqa: ANN202
     """frame index -> DenseFrame (None where the depth map cannot be read: that frame gets no dense terms)."""
-    undistort: dict[Camera, Any] = {}  # one undistortion map per camera model, not per frame
 
     def load(f: int):  # noqa: ANN202
         camera = Camera.from_row(frames[f])
-        if camera not in undistort:
-            undistort[camera] = undistort_depth(camera)
         try:
             depth = load_depth(frames[f])
         except InputError as exc:
             log.warning("joint refinement: %s; frame %d gets no dense terms", exc, f)
             return None
-        return dense_frame(depth, camera.intrinsics(), config, undistort[camera])
+        return dense_frame(depth, camera.intrinsics(), config, undistort_depth(camera))  # maps cached per camera
     return load
 
 
