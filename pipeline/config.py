@@ -162,12 +162,13 @@ def apply_setting(root: Any, item: str) -> None:
     key, sep, raw = item.partition("=")
     if not sep or not key:
         raise ValueError("expected KEY=VALUE, e.g. match.candidates.window=6")
-    *parents, name = key.split(".")
-    target = root
-    for part in parents:
-        if not dataclasses.is_dataclass(target) or not hasattr(target, part):
+    names = key.split(".")
+    chain = [root]  # the dataclasses along the path; chain[k] holds field names[k]
+    for part in names[:-1]:
+        if not dataclasses.is_dataclass(chain[-1]) or not hasattr(chain[-1], part):
             raise ValueError(f"unknown setting {key!r}")
-        target = getattr(target, part)
+        chain.append(getattr(chain[-1], part))
+    target, name = chain[-1], names[-1]
     if not dataclasses.is_dataclass(target) or name not in {f.name for f in dataclasses.fields(target)}:
         raise ValueError(f"unknown setting {key!r}")
     try:
@@ -177,6 +178,12 @@ def apply_setting(root: Any, item: str) -> None:
     hint = typing.get_type_hints(type(target))[name]
     if dataclasses.is_dataclass(getattr(target, name)):
         raise ValueError(f"{key!r} is a group of settings; set one of its fields")
-    setattr(target, name, _coerce(hint, value))
-    if hasattr(target, "__post_init__"):
-        target.__post_init__()
+    value = _coerce(hint, value)
+    for holder, field_name in reversed(list(zip(chain, names))):
+        if not type(holder).__dataclass_params__.frozen:
+            setattr(holder, field_name, value)
+            if hasattr(holder, "__post_init__"):
+                holder.__post_init__()
+            return
+        value = dataclasses.replace(holder, **{field_name: value})  # a frozen group: a changed copy
+    raise ValueError(f"{key!r} cannot be set: every group on its path is frozen")
