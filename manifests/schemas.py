@@ -161,8 +161,11 @@ QUALITY = pa.schema(
         pa.field("refinement", pa.string()),  # what refinement was kept, e.g. "bundle" or "none"
         pa.field("refinement_gain", pa.float64()),  # held-out residual before / after (> 1 = helped)
         pa.field("poses_from_pass", pa.int16()),  # the pass whose poses were kept (a later pass may keep earlier ones)
-        pa.field("depth_residual", pa.float64()),  # dense depth residual of the kept poses (pass choice; pass >= 1)
-        pa.field("depth_residual_rejected", pa.float64()),  # ... of the other pass's poses
+        # Pass choice (pass >= 1): the kept and the other pass's score under pass_choice_signal, lower is better:
+        # "odometry" = RMS displacement (m) from dense RGB-D odometry, "depth" = mean relative depth residual.
+        pa.field("depth_residual", pa.float64()),
+        pa.field("depth_residual_rejected", pa.float64()),
+        pa.field("pass_choice_signal", pa.string()),
         pa.field("runtime_s", pa.float64()),
         pa.field("likely_failed", pa.bool_(), nullable=False),
         pa.field("reason", pa.string()),  # why it is likely failed; null otherwise
@@ -212,6 +215,7 @@ CHECKPOINTS = pa.schema(
 #: null instead of being refused (a full version bump would make every run directory re-ingest).
 ADDED_COLUMNS: dict[str, frozenset[str]] = {
     "quality": frozenset({"depth_agreement", "poses_from_pass", "depth_residual", "depth_residual_rejected",
+                          "pass_choice_signal",
                           "refinement_reason", "calib_offset_m", "calib_offset_deg", "calib_colour_from_depth",
                           "calib_depth_scale", "calib_time_offset_s",
                           # keypoint fine-tuning's held-aside check

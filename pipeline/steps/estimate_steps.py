@@ -307,20 +307,22 @@ class RefineStep(EstimatorStep):
                 choice = choose_pass(frame_rows, world_from_cam, earlier_poses, self.conf.pass_choice)
                 if choice.keep_new:
                     quality_row.update(depth_residual=choice.residual_new,
-                                       depth_residual_rejected=choice.residual_previous)
+                                       depth_residual_rejected=choice.residual_previous,
+                                       pass_choice_signal=choice.signal)
                 else:  # carry the earlier pass's poses and verdict forward
                     earlier_quality = read_manifest(layout.quality(previous, sequence), "quality").to_pylist()[0]
                     source_pass = earlier_quality.get("poses_from_pass")
                     quality_row = {**earlier_quality, "pass": self.pass_, "runtime_s": runtime,
                                    "poses_from_pass": self.pass_ - 1 if source_pass is None else source_pass,
                                    "depth_residual": choice.residual_previous,
-                                   "depth_residual_rejected": choice.residual_new}
+                                   "depth_residual_rejected": choice.residual_new,
+                                   "pass_choice_signal": choice.signal}
                     world_from_cam, kinds = earlier_poses, earlier.column("pose_kind").to_pylist()
                     confidence = earlier.column("confidence").to_numpy()
                     quality = {k: quality_row[k] for k in ("likely_failed", "reason")}
-                    choice_note = (f"; kept pass {quality_row['poses_from_pass']}'s poses (depth residual "
-                                   f"{choice.residual_previous:.4f} vs {choice.residual_new:.4f}, t "
-                                   f"{choice.t_statistic:+.2f})")  # set whenever pass k - 1 is kept
+                    choice_note = (f"; kept pass {quality_row['poses_from_pass']}'s poses ({choice.signal} score "
+                                   f"{choice.residual_previous:.4g} vs {choice.residual_new:.4g} on {choice.pairs} "
+                                   f"frame pairs, t {choice.t_statistic:+.2f})")  # set whenever pass k - 1 is kept
             if self.conf.features.backend == "rootsift" and self.pass_ >= 1 and self.conf.features.checkpoint:
                 from stages.train.keypoint_finetune import holdout_quality  # the fine-tuning's held-aside check
 

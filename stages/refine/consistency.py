@@ -89,21 +89,80 @@ def pair_residuals(frames: list[dict[str, Any]], trajectories: list[np.ndarray],
     so it does not favour the features a trajectory came from; it does favour trajectories that align the
     depth maps themselves (depth ICP) where depth and colour disagree, so it is meant for two passes of one
     method, not for ranking methods."""
-    n = len(frames)
     columns = []
-    for gap in gaps:
-        if gap >= n:
-            continue
-        for i in np.unique(np.linspace(0, n - gap - 1, pairs_per_gap).astype(int)):
-            i, j = int(i), int(i) + gap
-            depth_i, depth_j, camera = load_depth(frames[i]), load_depth(frames[j]), Camera.from_row(frames[i])
-            pair: list[float | None] = []
-            for world_from_cam in trajectories:
-                relative = np.linalg.inv(world_from_cam[i]) @ world_from_cam[j]
-                warped = warped_depths(depth_i, depth_j, camera, relative, samples)
-                pair.append(None if warped is None else
-                            float(np.minimum(np.abs(warped[0] - warped[1]) / warped[1], cap).mean()))
-            if any(v is not None for v in pair):
-                columns.append([cap if v is None else v for v in pair])
+    for i, j in spread_pairs(len(frames), gaps, pairs_per_gap):
+        i, j = int(i), int(j)
+        depth_i, depth_j, camera = load_depth(frames[i]), load_depth(frames[j]), Camera.from_row(frames[i])
+        pair: list[float | None] = []
+        for world_from_cam in trajectories:
+            relative = np.linalg.inv(world_from_cam[i]) @ world_from_cam[j]
+            warped = warped_depths(depth_i, depth_j, camera, relative, samples)
+            pair.append(None if warped is None else
+                        float(np.minimum(np.abs(warped[0] - warped[1]) / warped[1], cap).mean()))
+        if any(v is not None for v in pair):
+            columns.append([cap if v is None else v for v in pair])
     return np.array(columns, dtype=np.float64).reshape(-1, len(trajectories)).T
 
+
+def spread_pairs(n: int, gaps: tuple[int, ...], pairs_per_gap: int) -> np.ndarray:
+    """[P x 2] frame pairs (i, i + gap): up to ``pairs_per_gap`` evenly spread ones per gap below ``n``."""
+    pairs = [(int(i), int(i) + gap) for gap in gaps if 0 < gap < n
+             for i in np.unique(np.linspace(0, n - gap - 1, pairs_per_gap).astype(int))]
+    return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+def displacement_sq(points: np.ndarray, error: np.ndarray) -> float:
+    """Mean squared distance [m^2] that ``error`` [4 x 4] moves ``points`` [P x 3] (0 for the identity)."""
+    moved = points @ error[:3, :3].T + error[:3, 3] - points
+    return float((moved**2).sum(axis=1).mean())
+
+
+def odometry_disagreement(frames: list[dict[str, Any]], trajectories: list[np.ndarray],
+                          gaps: tuple[int, ...] = (5, 10, 20), pairs_per_gap: int = 40, max_split_m: float = 0.002,
+                          samples: int = 400, odometry: Any = None) -> np.ndarray:
+    """[T x P] for T trajectories [N x 4 x 4] (world_from_cam) of the same frames: per frame pair (i, i + gap),
+    the mean squared distance [m^2] by which the trajectory's relative pose moves frame i's depth points away
+    from where dense RGB-D odometry (:func:`stages.refine.odometry.dense_odometry`) between the two frames
+    puts them.
+
+    The odometry is a reference that needs no ground truth and none of the features. Started from each
+    trajectory's relative pose in turn, a pair counts only where every start converged to the same answer
+    (within ``max_split_m`` of point displacement) and Open3D accepted it; each trajectory is scored against
+    every start's answer (the mean), so an answer that stayed nearer its own start favours none. The
+    reference has its own error e: with squared distances it adds |e|^2 + 2 <x, e> to a trajectory's true
+    error x, the same |e|^2 for every trajectory, so the difference between two trajectories estimates the
+    difference of their true squared errors as long as e is independent of x. These gaps are wider than the
+    bundle's odometry factors (1 and 2), so the reference is not one the trajectories were fitted to; but
+    where depth disagrees with colour (misregistered, scaled or noisy real-like depth) the factors and the
+    reference share a bias, and the trajectory that leans on the factors more looks better than it is.
+    ``odometry``: an OdometryConfig (default settings)."""
+    from .config import OdometryConfig
+    from .odometry import dense_odometry
+
+    n = len(frames)
+    pairs = spread_pairs(n, gaps, pairs_per_gap)
+    if len(pairs) == 0:
+        return np.zeros((len(trajectories), 0))
+    config = odometry or OdometryConfig()
+    everyone = np.ones(n, dtype=bool)
+    answers = []
+    for world_from_cam in trajectories:
+        factors = dense_odometry(frames, world_from_cam, everyone, config, pairs=pairs)
+        answers.append({(int(a), int(b)): m for a, b, m in zip(factors.a, factors.b, factors.cam_b_from_cam_a)})
+    columns = []
+    for a, b in pairs:
+        key = (int(a), int(b))
+        if not all(key in answer for answer in answers):
+            continue
+        pixels, z = depth_grid(load_depth(frames[key[0]]), samples)
+        if len(z) < 50:
+            continue
+        camera = Camera.from_row(frames[key[0]])
+        points = camera.lift(camera.undistort_pixels(pixels), z)
+        inverses = [np.linalg.inv(answer[key]) for answer in answers]
+        if any(displacement_sq(points, inverses[0] @ answer[key]) > max_split_m**2 for answer in answers[1:]):
+            continue
+        relative = [np.linalg.inv(world_from_cam[key[1]]) @ world_from_cam[key[0]] for world_from_cam in trajectories]
+        # Against every start's answer in turn: an answer that stayed nearer its own start favours no one.
+        columns.append([np.mean([displacement_sq(points, inverse @ r) for inverse in inverses]) for r in relative])
+    return np.array(columns, dtype=np.float64).reshape(-1, len(trajectories)).T

@@ -153,12 +153,12 @@ def odometry_pairs(registered: np.ndarray, gaps: tuple[int, ...]) -> np.ndarray:
 
 
 def dense_odometry(frames: list[dict[str, Any]], world_from_cam: np.ndarray, registered: np.ndarray,
-                   config: OdometryConfig) -> PoseFactors:
+                   config: OdometryConfig, pairs: np.ndarray | None = None) -> PoseFactors:
     """Relative-pose factors from dense RGB-D odometry (module docstring).
 
     frames: the rows of the frames manifest; world_from_cam: [N x 4 x 4] the starting poses (synchronized);
-    registered: [N] bool (unregistered frames get no odometry). Frames whose image or depth cannot be read
-    get no factors (logged)."""
+    registered: [N] bool (unregistered frames get no odometry); pairs: [E x 2] (a, b) to align instead of
+    those ``config.gaps`` apart. Frames whose image or depth cannot be read get no factors (logged)."""
     import open3d as o3d
 
     start = time.perf_counter()
@@ -168,10 +168,16 @@ def dense_odometry(frames: list[dict[str, Any]], world_from_cam: np.ndarray, reg
         list(config.iterations_per_level)), depth_diff_max=config.max_depth_diff_m, depth_min=config.min_depth_m,
         depth_max=config.max_depth_m)
     jacobian = odometry.RGBDOdometryJacobianFromHybridTerm()
-    pairs = odometry_pairs(registered, config.gaps)
+    if pairs is None:
+        pairs = odometry_pairs(registered, config.gaps)
+        keep = 2 * max(config.gaps) + 2  # a batch touches about batch / len(gaps) + max(gaps) frames
+    else:
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        pairs = pairs[registered[pairs[:, 0]] & registered[pairs[:, 1]]]
+        keep = 0  # given pairs may touch two new frames each
     workers = cpu_budget()
-    batch = 16 * workers  # pairs aligned together; they touch about batch / len(gaps) + max(gaps) frames
-    images = _RGBDImages(frames, config, keep=batch + 2 * max(config.gaps) + 2)
+    batch = 16 * workers  # pairs aligned together
+    images = _RGBDImages(frames, config, keep=2 * batch + keep)
     intrinsic: dict[Camera, Any] = {}
     cam_from_world = np.linalg.inv(world_from_cam)
 

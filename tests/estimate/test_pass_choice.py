@@ -1,10 +1,10 @@
-"""Pass choice: a later pass keeps its own poses only when they lower the dense depth residual; the true
-trajectory scores lower than slightly wrong ones; in a run, pass 1 of identical features carries pass 0's
-poses forward, and a worse pass 0 lets pass 1 keep its own (the unit reruns when pass 0 changes)."""
+"""Pass choice: a later pass keeps its own poses only when they lower the score of its signal (the
+disagreement with dense odometry at wider gaps, or the dense depth residual); the true trajectory scores
+lower than slightly wrong ones; in a run, pass 1 of identical features carries pass 0's poses forward, and a
+worse pass 0 lets pass 1 keep its own (the unit reruns when pass 0 changes)."""
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -16,7 +16,7 @@ from pipeline.context import RunContext
 from pipeline.runner import run_stage
 from pipeline.steps import IngestStep
 from pipeline.steps.estimate_steps import estimator_steps
-from stages.refine.consistency import pair_residuals
+from stages.refine.consistency import odometry_disagreement, pair_residuals
 from stages.refine.pass_choice import PassChoiceConfig, choose_pass
 
 from .conftest import render
@@ -48,15 +48,37 @@ def test_a_trajectory_that_moves_frames_out_of_view_scores_the_cap(easy_frames: 
     assert table.shape[1] > 0 and gone > right  # the lost pair counts against it
 
 
-def test_the_later_pass_is_kept_only_when_it_is_better(easy_frames: pa.Table) -> None:
+def test_the_odometry_disagreement_sees_millimetres_that_the_depth_residual_hardly_does(easy_frames: pa.Table) -> None:
     rows = easy_frames.to_pylist()
     truth, _ = column_to_matrices(easy_frames.column("gt_world_from_cam"))
-    wrong = _stretched(truth, 1.3)  # 10% is within the noise of 16 slow frames: the choice stays conservative
-    config = PassChoiceConfig(gaps=(4, 8))
-    assert choose_pass(rows, truth, wrong, config).keep_new
+    noisy = truth.copy()
+    noisy[:, :3, 3] += 0.003 * np.random.default_rng(0).standard_normal((len(truth), 3))  # 3 mm per axis
+    table = odometry_disagreement(rows, [truth, noisy], gaps=(4, 8))
+    assert table.shape[0] == 2 and table.shape[1] >= 16  # of 20 pairs: the two starts agree on nearly all
+    right, wrong = np.sqrt(table.mean(axis=1))
+    assert right < 0.002 and wrong > 0.004, (right, wrong)  # the truth within the odometry's own error
+    depth = pair_residuals(rows, [truth, noisy], gaps=(4, 8)).mean(axis=1)
+    assert wrong / right > 2 * depth[1] / depth[0], (right, wrong, depth)
+
+
+@pytest.mark.parametrize("signal", ["odometry", "depth"])
+def test_the_later_pass_is_kept_only_when_it_is_better(easy_frames: pa.Table, signal: str) -> None:
+    rows = easy_frames.to_pylist()
+    truth, _ = column_to_matrices(easy_frames.column("gt_world_from_cam"))
+    wrong = _stretched(truth, 1.3)  # 10% is within the depth residual's noise on 16 slow frames
+    config = PassChoiceConfig(gaps=(4, 8), signal=signal)
+    better = choose_pass(rows, truth, wrong, config)
+    assert better.keep_new and better.signal == signal and better.pairs > 0
     worse = choose_pass(rows, wrong, truth, config)
     assert not worse.keep_new and worse.residual_kept == worse.residual_previous
     assert not choose_pass(rows, truth, truth, config).keep_new  # a tie goes to the earlier pass
+
+
+def test_without_odometry_pairs_the_depth_residual_decides(easy_frames: pa.Table) -> None:
+    rows = easy_frames.to_pylist()[:10]
+    truth, _ = column_to_matrices(easy_frames.column("gt_world_from_cam"))
+    choice = choose_pass(rows, truth[:10], _stretched(truth[:10], 1.5), PassChoiceConfig(gaps=(5, 8)))
+    assert choice.signal == "depth" and choice.pairs > 0 and choice.keep_new  # 5 + 2 pairs: under 8
 
 
 @pytest.fixture(scope="module")
@@ -86,6 +108,7 @@ def test_identical_passes_carry_the_earlier_poses_forward(two_pass_run: RunConte
     assert q0["poses_from_pass"] == 0 and q0["depth_residual"] is None
     assert q1["poses_from_pass"] == 0 and q1["pass"] == 1
     assert q1["depth_residual"] == pytest.approx(q1["depth_residual_rejected"])
+    assert q1["pass_choice_signal"] in ("odometry", "depth")
 
 
 def test_a_worse_earlier_pass_lets_the_later_keep_its_own_poses(two_pass_run: RunContext) -> None:
@@ -125,6 +148,10 @@ def test_a_gain_carried_by_a_few_frame_pairs_is_not_enough(monkeypatch: pytest.M
     poses = np.tile(np.eye(4), (3, 1, 1))
     for new, kept in ((spread_out, True), (few, False)):
         monkeypatch.setattr(pass_choice, "pair_residuals", lambda *a, new=new, **k: np.stack([new, previous]))
-        choice = choose_pass([{}] * 3, poses, poses, PassChoiceConfig())
+        choice = choose_pass([{}] * 3, poses, poses, PassChoiceConfig(signal="depth"))
         assert choice.keep_new is kept, choice
         assert choice.residual_new == pytest.approx(new.mean())
+        monkeypatch.setattr(pass_choice, "odometry_disagreement", lambda *a, new=new, **k: np.stack([new, previous]))
+        choice = choose_pass([{}] * 3, poses, poses, PassChoiceConfig())
+        assert choice.keep_new is kept and choice.signal == "odometry", choice
+        assert choice.residual_new == pytest.approx(np.sqrt(new.mean()))
