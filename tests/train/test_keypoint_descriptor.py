@@ -154,8 +154,8 @@ def test_row_stack_addresses_several_stores_as_one() -> None:
 def test_the_step_budget_comes_from_the_number_of_frames() -> None:
     from stages.train.keypoint_descriptor import KeypointFinetuneConfig
 
-    config = KeypointFinetuneConfig()  # 2 steps per frame, within [100, 400]
-    assert [config.step_budget(n) for n in (10, 140, 1000)] == [100, 280, 400]
+    config = KeypointFinetuneConfig()  # 2 steps per frame, within [100, 2000]
+    assert [config.step_budget(n) for n in (10, 140, 1000, 1140)] == [100, 280, 2000, 2000]
     with pytest.raises(ValueError, match="steps_per_frame"):
         KeypointFinetuneConfig(steps_per_frame=0)
 
