@@ -304,7 +304,8 @@ class RefineStep(EstimatorStep):
                 earlier = None
             if earlier is not None:
                 earlier_poses, _ = column_to_matrices(earlier.column("world_from_cam"))
-                choice = choose_pass(frame_rows, world_from_cam, earlier_poses, self.conf.pass_choice)
+                choice = choose_pass(frame_rows, world_from_cam, earlier_poses, self.conf.pass_choice,
+                                     self.conf.refine.odometry)
                 if choice.keep_new:
                     quality_row.update(depth_residual=choice.residual_new,
                                        depth_residual_rejected=choice.residual_previous,

@@ -73,13 +73,15 @@ class PassChoice:
 
 
 def choose_pass(frames: list[dict[str, Any]], new_world_from_cam: np.ndarray, previous_world_from_cam: np.ndarray,
-                config: PassChoiceConfig) -> PassChoice:
-    """Compare a pass's trajectory [N x 4 x 4] with the previous pass's [N x 4 x 4] on the same frames."""
+                config: PassChoiceConfig, odometry: Any = None) -> PassChoice:
+    """Compare a pass's trajectory [N x 4 x 4] with the previous pass's [N x 4 x 4] on the same frames.
+    odometry: the run's OdometryConfig for the odometry signal (its gaps are not used; default settings when
+    None)."""
     trajectories = [new_world_from_cam, previous_world_from_cam]
     signal = config.signal
     if signal == "odometry":
         new, previous = odometry_disagreement(frames, trajectories, config.gaps, config.pairs_per_gap,
-                                              config.max_split_m)
+                                              config.max_split_m, odometry=odometry)
         if new.size < MIN_ODOMETRY_PAIRS:  # the alignments rarely agree (texture-poor, or one pass far off)
             signal = "depth"
     if signal == "depth":
