@@ -168,16 +168,16 @@ def dense_odometry(frames: list[dict[str, Any]], world_from_cam: np.ndarray, reg
         list(config.iterations_per_level)), depth_diff_max=config.max_depth_diff_m, depth_min=config.min_depth_m,
         depth_max=config.max_depth_m)
     jacobian = odometry.RGBDOdometryJacobianFromHybridTerm()
+    workers = cpu_budget()
+    batch = 16 * workers  # pairs aligned together
     if pairs is None:
         pairs = odometry_pairs(registered, config.gaps)
-        keep = 2 * max(config.gaps) + 2  # a batch touches about batch / len(gaps) + max(gaps) frames
+        keep = batch + 2 * max(config.gaps) + 2  # a batch touches about batch / len(gaps) + max(gaps) frames
     else:
         pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         pairs = pairs[registered[pairs[:, 0]] & registered[pairs[:, 1]]]
-        keep = 0  # given pairs may touch two new frames each
-    workers = cpu_budget()
-    batch = 16 * workers  # pairs aligned together
-    images = _RGBDImages(frames, config, keep=2 * batch + keep)
+        keep = 2 * batch  # given pairs may touch two new frames each
+    images = _RGBDImages(frames, config, keep=keep)
     intrinsic: dict[Camera, Any] = {}
     cam_from_world = np.linalg.inv(world_from_cam)
 
