@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 LOSSES = ("linear", "huber", "soft_l1", "cauchy")
+ODOMETRY_METHODS = ("hybrid", "point_to_plane", "lower_closure", "both")
 SOLVERS = ("lm", "scipy")
 
 
@@ -107,6 +108,7 @@ class OdometryConfig:
     """Settings of :func:`stages.refine.odometry.dense_odometry` (see its module docstring)."""
 
     gaps: tuple[int, ...] = (1, 2)  # odometry between registered frames this many registered frames apart
+    method: str = "hybrid"  # one of ODOMETRY_METHODS (stages.refine.odometry's docstring)
     iterations_per_level: tuple[int, ...] = (10, 5, 3)  # coarse to fine; it starts from the synchronized poses
     max_depth_diff_m: float = 0.07  # correspondence threshold of the depth term
     min_depth_m: float = 0.2
@@ -125,6 +127,8 @@ class OdometryConfig:
     def __post_init__(self) -> None:
         if not self.gaps or min(self.gaps) < 1 or not self.iterations_per_level:
             raise ValueError("odometry gaps must be >= 1 and iterations_per_level non-empty")
+        if self.method not in ODOMETRY_METHODS:
+            raise ValueError(f"odometry method must be one of {ODOMETRY_METHODS}, got {self.method!r}")
         if self.points_per_edge <= 0 or self.sigma_m <= 0 or not 0 <= self.min_overlap <= 1:
             raise ValueError("points_per_edge and sigma_m must be > 0, min_overlap in [0, 1]")
         if self.closure_ratio < 0 or not 0 < self.min_noise_m <= self.max_noise_m:

@@ -8,6 +8,18 @@ a :class:`~stages.refine.pose_factors.PoseFactors` edge that the bundle adjustme
 the reprojection and depth terms of the tracks: the tracks carry the wide baselines and loops, the
 odometry the precision between neighbours.
 
+Terms (``method``): ``hybrid`` is Open3D's legacy odometry above. ``point_to_plane`` is its tensor odometry
+on the depth alone (point-to-plane, coarse to fine, Huber loss), about 3.6x faster per pair; started from the
+ground truth perturbed by 2 mm / 0.2 deg on the accuracy benchmark's sequences it is 2-3x more precise than the
+hybrid on easy, fast_motion and low_texture (0.6-0.7 mm against 1.4-1.8 mm between neighbours), about as
+precise on the misregistered and real-like sensors, and lost (centimetres) where half the depth is missing
+(depth_holes). ``lower_closure`` runs both and keeps the set whose triangle closure (below) is smaller (it
+sees those failures, but picks the wrong term on misregistered depth). ``both`` uses the two
+sets as separate factors, each weighted by its own closure: their errors partly average out, and with gap 4
+added the misregistered and real-like sensors no longer lose accuracy (docs/refinement.md, "Both odometry
+terms"). Each depth-only alignment runs on one Open3D thread (the pool runs several), so that its sums
+come out the same from run to run.
+
 Gating (a dense alignment can slide into a wrong minimum on texture-poor or repetitive views): a result is
 used only when Open3D reports success, at least ``min_overlap`` of the source's valid depth pixels support
 it, and it moves the synchronized relative pose by at most ``max_change_m`` / ``max_change_deg``.
@@ -55,11 +67,12 @@ log = logging.getLogger("syncpose.refine")
 
 
 class _RGBDImages:
-    """Frames as Open3D RGB-D images (grey + metric depth), undistorted to the pinhole model where the camera
-    has distortion; the last few are cached (each frame is used by the next ``max(gaps)`` frames)."""
+    """Frames as Open3D RGB-D images (grey + metric depth; ``tensor``: Open3D's tensor images, for the point-to-plane
+    term), undistorted to the pinhole model where the camera has distortion; the last few are cached (each frame
+    is used by the next ``max(gaps)`` frames)."""
 
-    def __init__(self, frames: list[dict[str, Any]], config: OdometryConfig, keep: int) -> None:
-        self.frames, self.config, self.keep = frames, config, keep
+    def __init__(self, frames: list[dict[str, Any]], config: OdometryConfig, keep: int, tensor: bool = False) -> None:
+        self.frames, self.config, self.keep, self.tensor = frames, config, keep, tensor
         self.cache: OrderedDict[int, tuple[Any, int] | None] = OrderedDict()
 
     def camera(self, f: int) -> Camera:
@@ -84,11 +97,16 @@ class _RGBDImages:
         step = decimation(self.camera(f).width, self.config.max_width)
         if step > 1:
             grey, depth = _block_mean(grey.astype(np.float32), step).astype(np.uint8), _block_depth(depth, step)
+        valid = int(np.count_nonzero(depth))
+        if self.tensor:  # the point-to-plane term reads only the depth; the image API still wants 3 colour channels
+            colour = np.repeat(np.ascontiguousarray(grey, dtype=np.float32)[..., None] / 255.0, 3, axis=2)
+            return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3d.core.Tensor(colour)), o3d.t.geometry.Image(
+                o3d.core.Tensor(np.ascontiguousarray(depth, dtype=np.float32)[..., None]))), valid
         image = o3d.geometry.RGBDImage.create_from_color_and_depth(
             o3d.geometry.Image(np.ascontiguousarray(grey)),
             o3d.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),
             depth_scale=1.0, depth_trunc=self.config.max_depth_m, convert_rgb_to_intensity=True)
-        return image, int(np.count_nonzero(depth))
+        return image, valid
 
     def load(self, wanted: np.ndarray, pool: ThreadPoolExecutor) -> None:
         """Make frames ``wanted`` [K] available in ``cache`` (reading the missing ones on ``pool``), dropping the
@@ -158,7 +176,42 @@ def dense_odometry(frames: list[dict[str, Any]], world_from_cam: np.ndarray, reg
 
     frames: the rows of the frames manifest; world_from_cam: [N x 4 x 4] the starting poses (synchronized);
     registered: [N] bool (unregistered frames get no odometry); pairs: [E x 2] (a, b) to align instead of
-    those ``config.gaps`` apart. Frames whose image or depth cannot be read get no factors (logged)."""
+    those ``config.gaps`` apart. Frames whose image or depth cannot be read get no factors (logged).
+    ``config.method`` picks the term: ``hybrid`` (photometric + depth), ``point_to_plane`` (depth only),
+    ``lower_closure`` (both; the one whose triangle closure is smaller, when both close enough triangles) or
+    ``both`` (the two sets together, each weighted by its own closure)."""
+    if config.method not in ("lower_closure", "both"):
+        return _odometry_with(frames, world_from_cam, registered, config, pairs, config.method)
+    hybrid = _odometry_with(frames, world_from_cam, registered, config, pairs, "hybrid")
+    plane = _odometry_with(frames, world_from_cam, registered, config, pairs, "point_to_plane")
+    if config.method == "both":  # each set weighted by its own closure; a pair's two results err partly apart
+        log.info("dense odometry: both terms kept (triangle closure hybrid %s, point-to-plane %s)",
+                 _mm(*closure_noise(hybrid)), _mm(*closure_noise(plane)))
+        return PoseFactors(np.concatenate([hybrid.a, plane.a]).astype(np.int64),
+                           np.concatenate([hybrid.b, plane.b]).astype(np.int64),
+                           np.concatenate([hybrid.cam_b_from_cam_a, plane.cam_b_from_cam_a]),
+                           np.concatenate([hybrid.information, plane.information]))
+    (c_hybrid, n_hybrid), (c_plane, n_plane) = closure_noise(hybrid), closure_noise(plane)
+    if c_plane is None or n_plane < config.min_triangles:
+        chosen = hybrid
+    elif c_hybrid is None or n_hybrid < config.min_triangles:
+        chosen = plane
+    else:
+        chosen = plane if c_plane < c_hybrid else hybrid
+    log.info("dense odometry: %s term kept (triangle closure hybrid %s, point-to-plane %s)",
+             "point-to-plane" if chosen is plane else "hybrid", _mm(c_hybrid, n_hybrid), _mm(c_plane, n_plane))
+    return chosen
+
+
+def _mm(closure: float | None, triangles: int) -> str:
+    return "none" if closure is None else f"{closure * 1000:.2f} mm on {triangles} triangles"
+
+
+def _odometry_with(frames: list[dict[str, Any]], world_from_cam: np.ndarray, registered: np.ndarray,
+                   config: OdometryConfig, pairs: np.ndarray | None, term: str) -> PoseFactors:
+    """:func:`dense_odometry` with one ``term``: ``hybrid`` (Open3D's legacy photometric + depth odometry) or
+    ``point_to_plane`` (its tensor odometry on the depth alone, with the point-to-point information matrix of the
+    result, the same shape as the hybrid's)."""
     import open3d as o3d
 
     start = time.perf_counter()
@@ -168,6 +221,9 @@ def dense_odometry(frames: list[dict[str, Any]], world_from_cam: np.ndarray, reg
         list(config.iterations_per_level)), depth_diff_max=config.max_depth_diff_m, depth_min=config.min_depth_m,
         depth_max=config.max_depth_m)
     jacobian = odometry.RGBDOdometryJacobianFromHybridTerm()
+    tensor = o3d.t.pipelines.odometry
+    criteria = [tensor.OdometryConvergenceCriteria(n) for n in config.iterations_per_level]
+    loss = tensor.OdometryLossParams(depth_outlier_trunc=config.max_depth_diff_m)
     workers = cpu_budget()
     batch = 16 * workers  # pairs aligned together
     if pairs is None:
@@ -177,7 +233,7 @@ def dense_odometry(frames: list[dict[str, Any]], world_from_cam: np.ndarray, reg
         pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         pairs = pairs[registered[pairs[:, 0]] & registered[pairs[:, 1]]]
         keep = 2 * batch  # given pairs may touch two new frames each
-    images = _RGBDImages(frames, config, keep=keep)
+    images = _RGBDImages(frames, config, keep=keep, tensor=term == "point_to_plane")
     intrinsic: dict[Camera, Any] = {}
     cam_from_world = np.linalg.inv(world_from_cam)
 
@@ -188,48 +244,68 @@ def dense_odometry(frames: list[dict[str, Any]], world_from_cam: np.ndarray, reg
         if source is None or target is None:
             return None
         init = cam_from_world[b] @ world_from_cam[a]  # cam_b_from_cam_a
+        if term == "point_to_plane":
+            K = intrinsic[images.camera(a)]
+            try:
+                result = tensor.rgbd_odometry_multi_scale(source[0], target[0], K, o3d.core.Tensor(init), 1.0,
+                                                          config.max_depth_m, criteria, tensor.Method.PointToPlane,
+                                                          loss)
+                info = tensor.compute_odometry_information_matrix(source[0].depth, target[0].depth, K,
+                                                                  result.transformation, config.max_depth_diff_m,
+                                                                  1.0, config.max_depth_m)
+            except RuntimeError:  # "Singular 6x6 linear system": too few depth points overlap (a refused pair)
+                return False, init, init, np.zeros((6, 6)), source[1]
+            return result.fitness > 0, init, result.transformation.numpy(), info.numpy(), source[1]
         ok, trans, info = odometry.compute_rgbd_odometry(source[0], target[0], intrinsic[images.camera(a)], init,
                                                          jacobian, option)
         return ok, init, np.asarray(trans), np.asarray(info), source[1]
 
     a_out, b_out, meas, info_out = [], [], [], []
     refused = {"failed": 0, "overlap": 0, "moved": 0}
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        for lo in range(0, len(pairs), batch):
-            chunk = pairs[lo : lo + batch]
-            images.load(np.unique(chunk), pool)
-            for f in np.unique(chunk):
-                camera = images.camera(int(f))
-                if camera not in intrinsic:
-                    intrinsic[camera] = o3d.camera.PinholeCameraIntrinsic(
-                        *decimated_intrinsics(camera, decimation(camera.width, config.max_width)))
-            for (a, b), result in zip(chunk, pool.map(align, chunk)):
-                if result is None:
-                    continue
-                ok, init, trans, info, valid = result
-                n = float(info[5, 5])  # the number of correspondences
-                if not ok or n <= 0 or not np.isfinite(trans).all():
-                    refused["failed"] += 1
-                    continue
-                if n < config.min_overlap * valid:
-                    refused["overlap"] += 1
-                    continue
-                change = np.linalg.inv(init) @ trans
-                if (np.linalg.norm(change[:3, 3]) > config.max_change_m
-                        or np.degrees(rotation_angle(change[None, :3, :3])[0]) > config.max_change_deg):
-                    refused["moved"] += 1
-                    continue
-                trans, info = _rounded(trans, info)
-                a_out.append(a)
-                b_out.append(b)
-                meas.append(trans)
-                info_out.append(info / n)
+    threads = o3d.utility.get_max_threads()
+    if term == "point_to_plane":  # its sums' order follows Open3D's own threads: with one each, runs are equal
+        o3d.utility.set_max_threads(1)
+    try:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            for lo in range(0, len(pairs), batch):
+                chunk = pairs[lo : lo + batch]
+                images.load(np.unique(chunk), pool)
+                for f in np.unique(chunk):
+                    camera = images.camera(int(f))
+                    if camera not in intrinsic:
+                        w, h, fx, fy, cx, cy = decimated_intrinsics(camera, decimation(camera.width, config.max_width))
+                        intrinsic[camera] = (o3d.core.Tensor(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]))
+                                             if term == "point_to_plane" else
+                                             o3d.camera.PinholeCameraIntrinsic(w, h, fx, fy, cx, cy))
+                for (a, b), result in zip(chunk, pool.map(align, chunk)):
+                    if result is None:
+                        continue
+                    ok, init, trans, info, valid = result
+                    n = float(info[5, 5])  # the number of correspondences
+                    if not ok or n <= 0 or not np.isfinite(trans).all():
+                        refused["failed"] += 1
+                        continue
+                    if n < config.min_overlap * valid:
+                        refused["overlap"] += 1
+                        continue
+                    change = np.linalg.inv(init) @ trans
+                    if (np.linalg.norm(change[:3, 3]) > config.max_change_m
+                            or np.degrees(rotation_angle(change[None, :3, :3])[0]) > config.max_change_deg):
+                        refused["moved"] += 1
+                        continue
+                    trans, info = _rounded(trans, info)
+                    a_out.append(a)
+                    b_out.append(b)
+                    meas.append(trans)
+                    info_out.append(info / n)
+    finally:
+        o3d.utility.set_max_threads(threads)
     if not a_out:
         log.info("dense odometry: none of %d pairs kept (refused: %s)", len(pairs), refused)
         return PoseFactors.empty()
     factors = weighted(PoseFactors(np.array(a_out), np.array(b_out), np.array(meas), np.array(info_out)), config)
-    log.info("dense odometry: %d of %d pairs kept (refused: %s), noise %s, in %.1f s", len(factors), len(pairs),
-             refused, "fixed" if factors.noise_m is None else f"{factors.noise_m * 1000:.2f} mm",
+    log.info("dense odometry (%s): %d of %d pairs kept (refused: %s), noise %s, in %.1f s", term, len(factors),
+             len(pairs), refused, "fixed" if factors.noise_m is None else f"{factors.noise_m * 1000:.2f} mm",
              time.perf_counter() - start)
     return factors
 
