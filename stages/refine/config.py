@@ -107,8 +107,11 @@ class JointConfig:
 class OdometryConfig:
     """Settings of :func:`stages.refine.odometry.dense_odometry` (see its module docstring)."""
 
-    gaps: tuple[int, ...] = (1, 2)  # odometry between registered frames this many registered frames apart
-    method: str = "hybrid"  # one of ODOMETRY_METHODS (stages.refine.odometry's docstring)
+    # Between registered frames 1, 2 and 4 registered frames apart, with both terms (each weighted by its own
+    # closure at closure_ratio 2.47 = 3.5 / sqrt 2: the two sets weigh what one set did at 3.5). Chosen on the
+    # accuracy benchmark's 17 synthetic sequences and the TUM sample (docs/refinement.md, "Both odometry terms").
+    gaps: tuple[int, ...] = (1, 2, 4)  # odometry between registered frames this many registered frames apart
+    method: str = "both"  # one of ODOMETRY_METHODS (stages.refine.odometry's docstring)
     iterations_per_level: tuple[int, ...] = (10, 5, 3)  # coarse to fine; it starts from the synchronized poses
     max_depth_diff_m: float = 0.07  # correspondence threshold of the depth term
     min_depth_m: float = 0.2
@@ -117,7 +120,7 @@ class OdometryConfig:
     min_overlap: float = 0.3  # share of the source's valid depth pixels that must support the alignment
     max_change_m: float = 0.05  # a result that moves the synchronized relative pose further is refused
     max_change_deg: float = 3.0
-    closure_ratio: float = 3.5  # per-axis noise of an edge = median triangle closure / this (0: fixed weights)
+    closure_ratio: float = 2.47  # per-axis noise of an edge = median triangle closure / this (0: fixed weights)
     min_triangles: int = 10  # fewer closed triangles: the fixed weights below
     min_noise_m: float = 2e-4  # the closure's noise estimate is clamped to [min_noise_m, max_noise_m]
     max_noise_m: float = 5e-3
@@ -145,15 +148,16 @@ class RefineConfig:
     Defaults chosen on the accuracy benchmark's 17 synthetic sequences and the real TUM sample together
     (docs/refinement.md): windows of 200 frames (40-frame windows held too many frames fixed), a Cauchy
     loss, dense RGB-D odometry between neighbours as relative-pose factors, and the two-sided check with
-    ``min_gain`` -0.01: the refined poses are kept unless either held-aside error rises by more than 1%.
+    ``min_gain`` -0.05: the refined poses are kept unless either held-aside error rises by more than 5%.
     (The odometry pulls the poses a little away from the tracks' own optimum, which moves their held-aside
-    errors by a few tenths of a percent either way while the ATE drops by a quarter; a 2% gain was required
-    while the tracks lost most observations.)"""
+    errors by a few percent either way while the ATE drops by a quarter: with gap 4, covered_gap's pixel error
+    rose 3.2% while its ATE fell 37%; a 2% gain was required while the tracks lost most observations, -1%
+    until 2026-12-23.)"""
 
     method: str = "bundle"
     bundle: BundleConfig = field(default_factory=_refine_bundle)
     holdout_fraction: float = 0.15
-    min_gain: float = -0.01  # kept unless a held-aside error rises by more than 1% (docs/refinement.md)
+    min_gain: float = -0.05  # kept unless a held-aside error rises by more than 5% (docs/refinement.md)
     check: str = "both"
     max_step_change_m: float = 0.05  # between consecutive registered frames: the refinement may change the
     max_step_change_ratio: float = 0.5  # relative translation by at most this (+ this share of the step)

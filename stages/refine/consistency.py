@@ -11,6 +11,7 @@ residual over several gaps compares two passes of the estimator (:mod:`stages.re
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -135,7 +136,9 @@ def odometry_disagreement(frames: list[dict[str, Any]], trajectories: list[np.nd
     bundle's odometry factors (1 and 2), so the reference is not one the trajectories were fitted to; but
     where depth disagrees with colour (misregistered, scaled or noisy real-like depth) the factors and the
     reference share a bias, and the trajectory that leans on the factors more looks better than it is.
-    ``odometry``: an OdometryConfig (default settings)."""
+    ``odometry``: an OdometryConfig (default settings); whatever its ``method``, the reference is the hybrid
+    term, the one these gaps were measured with (the depth-only term loses frames where depth has holes).
+    """
     from .config import OdometryConfig
     from .odometry import dense_odometry
 
@@ -143,7 +146,7 @@ def odometry_disagreement(frames: list[dict[str, Any]], trajectories: list[np.nd
     pairs = spread_pairs(n, gaps, pairs_per_gap)
     if len(pairs) == 0:
         return np.zeros((len(trajectories), 0))
-    config = odometry or OdometryConfig()
+    config = dataclasses.replace(odometry or OdometryConfig(), method="hybrid")
     everyone = np.ones(n, dtype=bool)
     answers = []
     for world_from_cam in trajectories:

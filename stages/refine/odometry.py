@@ -14,7 +14,7 @@ ground truth perturbed by 2 mm / 0.2 deg on the accuracy benchmark's sequences i
 hybrid on easy, fast_motion and low_texture (0.6-0.7 mm against 1.4-1.8 mm between neighbours), about as
 precise on the misregistered and real-like sensors, and lost (centimetres) where half the depth is missing
 (depth_holes). ``lower_closure`` runs both and keeps the set whose triangle closure (below) is smaller (it
-sees those failures, but picks the wrong term on misregistered depth). ``both`` uses the two
+sees those failures, but picks the wrong term on misregistered depth). ``both`` (the default) uses the two
 sets as separate factors, each weighted by its own closure: their errors partly average out, and with gap 4
 added the misregistered and real-like sensors no longer lose accuracy (docs/refinement.md, "Both odometry
 terms"). Each depth-only alignment runs on one Open3D thread (the pool runs several), so that its sums

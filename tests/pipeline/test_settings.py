@@ -10,9 +10,9 @@ from pipeline.config import EstimateConfig, apply_setting
 def test_a_setting_inside_a_frozen_group_is_set_on_a_changed_copy() -> None:
     config = EstimateConfig()
     before = config.refine.odometry
-    apply_setting(config, "refine.odometry.gaps=[1,2,4]")
+    apply_setting(config, "refine.odometry.gaps=[1,2,5]")
     apply_setting(config, "pass_choice.signal=depth")
-    assert config.refine.odometry.gaps == (1, 2, 4) and before.gaps == (1, 2)
+    assert config.refine.odometry.gaps == (1, 2, 5) and before.gaps == (1, 2, 4)
     assert config.refine.odometry.max_change_m == before.max_change_m  # the rest of the group is kept
     assert config.pass_choice.signal == "depth"
 
