@@ -98,7 +98,8 @@ def test_every_frame_is_posed_and_the_easy_sequence_succeeds(annotated: tuple[Pa
     report = {r["sequence"]: r for r in read_manifest(run / "reports" / f"{LABEL}.parquet", "evaluations").to_pylist()}
     assert report["easy"]["success"] and report["easy"]["ate_se3_cm"] < 2.0, report["easy"]
     assert not _quality(run, "easy")["likely_failed"]
-    assert "with 25 dense odometry factors" in _quality(run, "easy")["refinement_reason"]  # 13 + 12 pairs
+    # 13 + 12 + 10 pairs (gaps 1, 2, 4), each aligned by both terms
+    assert "with 70 dense odometry factors" in _quality(run, "easy")["refinement_reason"]
     assert "quality rootsift-pass0 easy: looks ok" in out
 
 
