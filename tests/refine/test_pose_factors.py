@@ -164,7 +164,8 @@ def test_dense_odometry_refines_perturbed_relative_poses_on_a_rendered_sequence(
     err0 = left_errors(eye, truth, before)
     # 2 cm steps at 320 x 240: a few millimetres per pair (at 160 x 120 about a centimetre: too coarse)
     moved, moved0 = np.linalg.norm(err[:, 3:], axis=1), np.linalg.norm(err0[:, 3:], axis=1)
-    assert moved.max() < 0.008 and moved.mean() < 0.6 * moved0.mean(), (moved, moved0)  # point-to-plane: 4.7 of 8.4 mm
+    share = 0.5 if method == "hybrid" else 0.6  # point-to-plane here: 4.7 of 8.4 mm
+    assert moved.max() < 0.008 and moved.mean() < share * moved0.mean(), (moved, moved0)
     assert np.all(np.linalg.eigvalsh(factors.information) > 0)
     # an unreadable frame gets no factors and names nothing fatal
     frames[2] = dict(frames[2], depth_path=str(tmp_path / "missing.png"))
