@@ -12,6 +12,10 @@ over one 6-dof pose per frame and one 3D point per track, with the robust loss a
 (reprojection alone is scale-free); its z^2 weighting lets near points carry the scale. A scale error
 that the depth itself carries (a uniformly biased depth map) cannot be seen and is not removed.
 
+A frame's keypoints may share an error (``frame_sigma_px``, estimated by :mod:`stages.refine.shared_error`):
+each observation then weighs 1 / (1 + n f^2 / s^2) (:func:`frame_weights`), so that n of them together constrain
+their frame no better than f allows.
+
 Windows: frames [s, s + window) are optimised together, s = 0, window - overlap, ...; frames already
 optimised by an earlier window (the overlap) and frames in ``fixed`` (default: frame 0) are held fixed
 as the gauge; a window with no held frame holds its first one. A window's tracks are the tracks
@@ -124,10 +128,28 @@ def _block_norms(res: np.ndarray) -> np.ndarray:
     return np.stack([res[:, 0] ** 2 + res[:, 1] ** 2, res[:, 2] ** 2], 1)
 
 
-def _robust_cost(res: np.ndarray, has_depth: np.ndarray, loss: str, scale: float) -> float:
-    """0.5 * sum of rho over the reprojection blocks and the depth residuals that exist."""
+def _robust_cost(res: np.ndarray, has_depth: np.ndarray, loss: str, scale: float,
+                 weight: np.ndarray | None = None) -> float:
+    """0.5 * sum of rho over the reprojection blocks and the depth residuals that exist, each observation's
+    two terms times its weight [O] (None: 1)."""
     rho, _ = _rho(_block_norms(res), loss, scale)
+    if weight is not None:
+        rho = rho * weight[:, None]
     return float(0.5 * (rho[:, 0].sum() + rho[has_depth, 1].sum()))
+
+
+def frame_weights(obs_frame: np.ndarray, num_frames: int, pixel_sigma: float, frame_sigma_px: float) -> np.ndarray:
+    """[O] weight of each observation when its frame's keypoints share an error of ``frame_sigma_px``.
+
+    n independent observations of sigma s constrain their frame as one of sigma s / sqrt(n); an error common
+    to all of them (motion blur, rolling shutter, a detector bias: the same shift for the whole frame) does
+    not average out, so the frame is known to sqrt(s^2 / n + f^2) at best. Weighting each observation by
+    1 / (1 + n f^2 / s^2) gives the frame that information, and leaves the relative-pose factors (dense
+    odometry) their say where the keypoints are numerous but share the error. f = 0: all weights 1."""
+    if frame_sigma_px <= 0:
+        return np.ones(len(obs_frame))
+    n = np.bincount(obs_frame, minlength=num_frames)[obs_frame].astype(np.float64)
+    return 1.0 / (1.0 + n * (frame_sigma_px / pixel_sigma) ** 2)
 
 
 class _WindowProblem:
@@ -157,6 +179,7 @@ class _WindowProblem:
         self.inv_sigma = np.stack(
             [np.full(len(z), 1.0 / config.pixel_sigma)] * 2 + [np.where(self.has_depth, 1.0 / sigma_z, 0.0)], 1
         )  # [O x 3]; the z row is 0 where there is no depth, so its residual and Jacobian vanish
+        self.weight = frame_weights(obs_frame, len(free), config.pixel_sigma, config.frame_sigma_px)
         self._cache_x: np.ndarray | None = None
         self._structure: tuple | None = None
         # relative-pose factors (frames local to the window); their Jacobians are constant (first order)
@@ -224,7 +247,7 @@ class _WindowProblem:
         return np.einsum("eij,ej->ei", self.factor_Lt, r)
 
     def cost(self, x: np.ndarray, config: BundleConfig) -> float:
-        cost = _robust_cost(self.evaluate(x), self.has_depth, config.loss, config.loss_scale)
+        cost = _robust_cost(self.evaluate(x), self.has_depth, config.loss, config.loss_scale, self.weight)
         if self.factors is not None:
             rho, _ = _rho(np.sum(self.factor_residuals(x) ** 2, 1), config.loss, config.factor_loss_scale)
             cost += 0.5 * float(rho.sum())
@@ -296,6 +319,7 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig) -> tuple
     for it in range(1, config.max_iterations + 1):
         res, J_pose, J_point = problem.blocks(x)
         _, w2 = _rho(_block_norms(res), config.loss, config.loss_scale)
+        w2 = w2 * problem.weight[:, None]
         w = np.stack([w2[:, 0], w2[:, 0], w2[:, 1]], 1)[:, :, None]  # [O x 3 x 1] row weights
         WJp, WJl = w * J_pose, w * J_point
         Hpp_o = np.einsum("ori,orj->oij", J_pose[fo], WJp[fo])  # [O' x 6 x 6]
@@ -464,6 +488,8 @@ def bundle_adjust(
         ends = np.concatenate([pose_factors.a, pose_factors.b])
         if ends.min() < 0 or ends.max() >= n:
             raise ValueError(f"relative-pose factors reference frames outside 0..{n - 1}")
+    if config.frame_sigma_px > 0 and config.solver != "lm":
+        raise ValueError(f"frame_sigma_px needs the 'lm' solver, got {config.solver!r}")
 
     frame_all = tracks.frame.astype(np.int64)
     uv_all = np.asarray(pixels(tracks.frame, tracks.keypoint), dtype=np.float64)

@@ -28,6 +28,7 @@ class BundleConfig:
     solver: str = "lm"  # one of SOLVERS
     function_tolerance: float = 1e-6  # stop when an accepted step lowers the cost by less than this fraction
     factor_loss_scale: float = 3.0  # where the robust loss bends for relative-pose factors (whitened norm)
+    frame_sigma_px: float = 0.0  # an error shared by all of a frame's keypoints (0: none; see the docstring)
 
     def __post_init__(self) -> None:
         if self.window < 2:
@@ -40,6 +41,8 @@ class BundleConfig:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
+        if self.frame_sigma_px < 0:
+            raise ValueError(f"frame_sigma_px must be >= 0, got {self.frame_sigma_px}")
         if self.loss_scale <= 0 or self.max_iterations < 1 or self.min_track_length < 2:
             raise ValueError("loss_scale must be > 0, max_iterations >= 1, min_track_length >= 2")
 
@@ -126,6 +129,10 @@ class OdometryConfig:
     max_noise_m: float = 5e-3
     points_per_edge: float = 150.0  # fixed weights: an edge weighs as this many independent points ...
     sigma_m: float = 0.01  # ... of this noise (docs/refinement.md)
+    time_align: bool = False  # move the factors to the colour camera's times (stages.refine.factor_timing)
+    max_time_offset_s: float = 0.05  # searched for the depth images' unknown offset, in steps of
+    time_offset_step_s: float = 0.002
+    time_offset_min_gain: float = 0.02  # kept when the factors then agree with the poses this much better
 
     def __post_init__(self) -> None:
         if not self.gaps or min(self.gaps) < 1 or not self.iterations_per_level:
@@ -136,6 +143,8 @@ class OdometryConfig:
             raise ValueError("points_per_edge and sigma_m must be > 0, min_overlap in [0, 1]")
         if self.closure_ratio < 0 or not 0 < self.min_noise_m <= self.max_noise_m:
             raise ValueError("closure_ratio must be >= 0 and 0 < min_noise_m <= max_noise_m")
+        if self.max_time_offset_s < 0 or self.time_offset_step_s <= 0:
+            raise ValueError("max_time_offset_s must be >= 0 and time_offset_step_s > 0")
 
 
 @dataclass
@@ -168,6 +177,12 @@ class RefineConfig:
     # and lowers the dense depth residual of the kept candidate by joint_min_gain, consistently over frame
     # pairs (paired t statistic <= -joint_min_t).
     odometry_enabled: bool = True  # dense RGB-D odometry factors in the bundle adjustment (stages.refine.odometry)
+    # The bundle adjustment again with the keypoints' shared per-frame error (stages.refine.shared_error) when
+    # the odometry disagrees with its poses by more than this many times the odometry's own closure (0: never).
+    shared_error_ratio: float = 2.0
+    # ... tested only where the depth images were taken with the colour ones (timestamps and the odometry's own
+    # timing estimate within this): otherwise the odometry carries the motion between the two instants.
+    shared_error_max_apart_s: float = 0.001
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     joint_enabled: bool = True
     joint: JointConfig = field(default_factory=JointConfig)

@@ -190,7 +190,8 @@ def dense_odometry(frames: list[dict[str, Any]], world_from_cam: np.ndarray, reg
         return PoseFactors(np.concatenate([hybrid.a, plane.a]).astype(np.int64),
                            np.concatenate([hybrid.b, plane.b]).astype(np.int64),
                            np.concatenate([hybrid.cam_b_from_cam_a, plane.cam_b_from_cam_a]),
-                           np.concatenate([hybrid.information, plane.information]))
+                           np.concatenate([hybrid.information, plane.information]),
+                           group=np.concatenate([np.zeros(len(hybrid)), np.ones(len(plane))]))
     (c_hybrid, n_hybrid), (c_plane, n_plane) = closure_noise(hybrid), closure_noise(plane)
     if c_plane is None or n_plane < config.min_triangles:
         chosen = hybrid

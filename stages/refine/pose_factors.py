@@ -36,6 +36,7 @@ class PoseFactors:
     cam_b_from_cam_a: np.ndarray
     information: np.ndarray
     noise_m: float | None = None
+    group: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.a = np.asarray(self.a, dtype=np.int64).reshape(-1)
@@ -45,13 +46,16 @@ class PoseFactors:
         self.information = np.asarray(self.information, dtype=np.float64).reshape(e, 6, 6)
         if len(self.b) != e:
             raise ValueError(f"pose factors: {e} first frames but {len(self.b)} second frames")
+        self.group = np.zeros(e, dtype=np.int64) if self.group is None else np.asarray(self.group, np.int64).reshape(-1)
+        if len(self.group) != e:
+            raise ValueError(f"pose factors: {e} factors but {len(self.group)} groups")
 
     def __len__(self) -> int:
         return len(self.a)
 
     def subset(self, keep: np.ndarray) -> PoseFactors:
         return PoseFactors(self.a[keep], self.b[keep], self.cam_b_from_cam_a[keep], self.information[keep],
-                           self.noise_m)
+                           self.noise_m, self.group[keep])
 
     @staticmethod
     def empty() -> PoseFactors:

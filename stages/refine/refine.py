@@ -26,9 +26,11 @@ from stages.common.rgbd import Camera, load_depth
 from .bundle import bundle_adjust
 from .config import RefineConfig  # defined there (no scipy); re-exported
 from .consistency import pair_residuals
+from .factor_timing import estimate_time_offset, time_aligned
 from .holdout import holdout_error, holdout_triangulation_error, split_holdout
 from .joint import Calibration, JointConfig, dense_frame, depth_trajectory, joint_adjust, undistort_depth
 from .odometry import dense_odometry
+from .shared_error import shared_keypoint_error
 from .tracks import build_tracks
 
 log = logging.getLogger("syncpose.refine")
@@ -94,11 +96,18 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
 
     fixed = ~registered
     fixed[int(np.flatnonzero(registered)[0])] = True  # the first registered frame holds the gauge
-    factors = None
+    factors, tau = None, 0.0
     if frames is not None and config.odometry_enabled:
         factors = dense_odometry(frames, world_from_cam, registered, config.odometry)
+        depth_ts = _depth_timestamps(frames)
+        tau = estimate_time_offset(factors, world_from_cam, timestamps, depth_ts, config.odometry)
+        if config.odometry.time_align:
+            factors = time_aligned(factors, world_from_cam, timestamps, depth_ts, tau)
     sparse = _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score, fixed,
                                config, factors)
+    if factors is not None and len(factors) and config.shared_error_ratio > 0:
+        sparse = _shared_error_candidate(sparse, world_from_cam, timestamps, intrinsics, registered, train, pixels,
+                                         depths, fixed, frames, factors, tau, config)
     if frames is None or not config.joint_enabled:
         return sparse
     return _joint_candidate(sparse, world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score,
@@ -140,6 +149,62 @@ def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train,
                          float(before[first]), float(after[first]), why)
 
 
+def _depth_timestamps(frames: list[dict[str, Any]]) -> np.ndarray:
+    return np.array([float(r.get("depth_timestamp", r["timestamp"])) for r in frames])
+
+
+def _shared_error_candidate(kept: RefineOutcome, world_from_cam, timestamps, intrinsics, registered, train, pixels,
+                            depths, fixed, frames, factors, tau: float, config: RefineConfig) -> RefineOutcome:  # noqa: ANN001
+    """The bundle adjustment with the keypoints' shared per-frame error, when the odometry finds one
+    (:mod:`stages.refine.shared_error`); it replaces the kept candidate when it passes the step guard and lowers
+    the dense depth residual consistently over frame pairs (the held-aside keypoints share the error it models,
+    so they cannot judge it)."""
+    depth_ts = _depth_timestamps(frames)
+    apart = float(np.max(np.abs(depth_ts - timestamps))) + abs(tau)
+    if apart > config.shared_error_max_apart_s:
+        log.info("keypoints' shared error: not tested (depth up to %.1f ms apart from colour)", apart * 1000)
+        return kept
+    shared_px, why = shared_keypoint_error(factors, kept.world_from_cam, float(np.median(intrinsics[:, 0])),
+                                           config.shared_error_ratio, config.odometry.min_triangles)
+    if shared_px is None:
+        log.info("keypoints' shared error: none (%s)", why)
+        return kept
+    bundle = dataclasses.replace(config.bundle, frame_sigma_px=shared_px)
+    result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=bundle,
+                           pose_factors=factors)
+    refined = result.world_from_cam
+    if not np.isfinite(refined[registered]).all():
+        return dataclasses.replace(kept, reason=f"{kept.reason}; shared-error bundle not finite")
+    refined = interpolate_missing(refined, timestamps, registered)
+    jump = largest_step_change(world_from_cam, refined, registered, config)
+    if jump is not None:
+        log.warning("bundle adjustment with the shared error moved %s; not kept", jump)
+        return dataclasses.replace(kept, reason=f"{kept.reason}; shared-error bundle moved {jump}")
+    calib = Calibration(time_offset_s=tau)
+    new_res, kept_res = pair_residuals(frames, [depth_trajectory(refined, timestamps, depth_ts, calib),
+                                                depth_trajectory(kept.world_from_cam, timestamps, depth_ts, calib)])
+    better, test = lower_residual(new_res, kept_res, 0.0, config.joint_min_t)
+    verdict = "kept" if better else "not kept"
+    log.info("keypoints' shared error %.2f px (%s): bundle adjustment with it vs %s: %s: %s", shared_px, why,
+             kept.kept, test, verdict)
+    reason = f"keypoints' shared error {shared_px:.2f} px ({why}), bundle with it {verdict}: {test}"
+    if not better:
+        return dataclasses.replace(kept, reason=f"{kept.reason}; {reason}")
+    return RefineOutcome(refined, "bundle", None, kept.before, None, f"{kept.reason}; {reason}")
+
+
+def lower_residual(new: np.ndarray, old: np.ndarray, min_gain: float, min_t: float) -> tuple[bool, str]:
+    """Whether the per-pair residuals ``new`` [P] are lower than ``old`` [P] by ``min_gain`` on average,
+    consistently over the pairs (paired t <= -``min_t``), and the figures that say so."""
+    if new.size == 0:
+        return False, "no frame pairs overlap for the depth residual"
+    diff = new - old
+    spread = diff.std(ddof=1) / np.sqrt(diff.size) if diff.size > 1 else 0.0
+    t = float(diff.mean() / spread) if spread > 0 else 0.0
+    better = bool(new.mean() <= (1.0 - min_gain) * old.mean() and t <= -min_t)
+    return better, f"depth residual {old.mean():.4f} -> {new.mean():.4f} (t {t:+.1f})"
+
+
 def choose_joint(pixel_kept: float, pixel_joint: float, joint_residuals: np.ndarray, kept_residuals: np.ndarray,
                  config: RefineConfig) -> tuple[bool, str]:
     """Whether the joint candidate replaces the kept one, and why (ground-truth free).
@@ -151,15 +216,10 @@ def choose_joint(pixel_kept: float, pixel_joint: float, joint_residuals: np.ndar
     consistently over the pairs (paired t <= -``joint_min_t``)."""
     if np.isfinite(pixel_kept) and not pixel_joint <= (1.0 + config.joint_pixel_tolerance) * pixel_kept:
         return False, f"depth-free held-aside error {pixel_kept:.3f} -> {pixel_joint:.3f} px"
+    better, test = lower_residual(joint_residuals, kept_residuals, config.joint_min_gain, config.joint_min_t)
     if joint_residuals.size == 0:
-        return False, "no frame pairs overlap for the depth residual"
-    diff = joint_residuals - kept_residuals
-    spread = diff.std(ddof=1) / np.sqrt(diff.size) if diff.size > 1 else 0.0
-    t = float(diff.mean() / spread) if spread > 0 else 0.0
-    better = bool(joint_residuals.mean() <= (1.0 - config.joint_min_gain) * kept_residuals.mean()
-                  and t <= -config.joint_min_t)
-    return better, (f"depth-free held-aside error {pixel_kept:.3f} -> {pixel_joint:.3f} px, depth residual "
-                    f"{kept_residuals.mean():.4f} -> {joint_residuals.mean():.4f} (t {t:+.1f})")
+        return False, test
+    return better, f"depth-free held-aside error {pixel_kept:.3f} -> {pixel_joint:.3f} px, {test}"
 
 
 def _dense_frames(frames: list[dict[str, Any]], config: JointConfig):  # noqa: ANN202
@@ -179,7 +239,7 @@ def _dense_frames(frames: list[dict[str, Any]], config: JointConfig):  # noqa: A
 def _joint_candidate(kept: RefineOutcome, world_from_cam, timestamps, intrinsics, registered, train, pixels, depths,
                      score, fixed, pair_frames, frames, config: RefineConfig) -> RefineOutcome:
     """The dense joint refinement against the candidate kept so far (synchronized or sparse)."""
-    depth_ts = np.array([float(r.get("depth_timestamp", r["timestamp"])) for r in frames])
+    depth_ts = _depth_timestamps(frames)
     edges = np.asarray(pair_frames, dtype=np.int64).reshape(-1, 2)
     edges = edges[registered[edges[:, 0]] & registered[edges[:, 1]]]
     joint = dataclasses.replace(config.joint, bundle=config.bundle)  # the same windows, noise and loss as the bundle
