@@ -61,7 +61,7 @@ from stages.common.rgbd import Camera, load_depth, load_grey, undistortion_maps
 from stages.evaluate.metrics import rotation_angle
 
 from .config import OdometryConfig
-from .pose_factors import PoseFactors
+from .pose_factors import PoseFactors, triangle_closures
 
 log = logging.getLogger("syncpose.refine")
 
@@ -315,18 +315,10 @@ def closure_noise(factors: PoseFactors) -> tuple[float | None, int]:
     """(median translation closure in metres, number of triangles) over the triangles of the factors: edges
     (x, y), (y, z) and (x, z) all present, the closure being the translation of M_xz^-1 M_yz M_xy (None when
     there is no triangle)."""
-    index = {(int(x), int(y)): e for e, (x, y) in enumerate(zip(factors.a, factors.b))}
-    after: dict[int, list[int]] = {}
-    for x, y in index:
-        after.setdefault(x, []).append(y)
-    triangles = [(index[(x, y)], index[(y, z)], index[(x, z)])
-                 for x, ys in after.items() for y in ys for z in after.get(y, ()) if (x, z) in index]
-    if not triangles:
+    closure = triangle_closures(factors)
+    if not len(closure):
         return None, 0
-    xy, yz, xz = (np.array(t) for t in zip(*triangles))
-    M = factors.cam_b_from_cam_a
-    closure = np.linalg.inv(M[xz]) @ M[yz] @ M[xy]
-    return float(np.median(np.linalg.norm(closure[:, :3, 3], axis=1))), len(triangles)
+    return float(np.median(np.linalg.norm(closure[:, :3, 3], axis=1))), len(closure)
 
 
 def weighted(factors: PoseFactors, config: OdometryConfig) -> PoseFactors:

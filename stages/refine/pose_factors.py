@@ -62,6 +62,25 @@ class PoseFactors:
         return PoseFactors(np.zeros(0), np.zeros(0), np.zeros((0, 4, 4)), np.zeros((0, 6, 6)))
 
 
+def triangle_closures(factors: PoseFactors) -> np.ndarray:
+    """[T x 4 x 4] M_xz^-1 M_yz M_xy over the triangles of the factors: edges (x, y), (y, z) and (x, z) all
+    present within one group (identity for consistent measurements; T may be 0)."""
+    found = []
+    for group in np.unique(factors.group):
+        members = np.flatnonzero(factors.group == group)
+        index = {(int(factors.a[e]), int(factors.b[e])): int(e) for e in members}
+        after: dict[int, list[int]] = {}
+        for x, y in index:
+            after.setdefault(x, []).append(y)
+        found += [(index[(x, y)], index[(y, z)], index[(x, z)])
+                  for x, ys in after.items() for y in ys for z in after.get(y, ()) if (x, z) in index]
+    if not found:
+        return np.zeros((0, 4, 4))
+    xy, yz, xz = (np.array(t) for t in zip(*found))
+    M = factors.cam_b_from_cam_a
+    return np.linalg.inv(M[xz]) @ M[yz] @ M[xy]
+
+
 def whitening(information: np.ndarray) -> np.ndarray:
     """[E x 6 x 6] L^T with information = L L^T (a tiny ridge keeps semi-definite matrices factorable)."""
     ridge = 1e-9 * np.maximum(np.trace(information, axis1=1, axis2=2), 1e-300)[:, None, None] * np.eye(6)

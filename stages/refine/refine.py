@@ -106,8 +106,8 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
     sparse = _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score, fixed,
                                config, factors)
     if factors is not None and len(factors) and config.shared_error_ratio > 0:
-        sparse = _shared_error_candidate(sparse, world_from_cam, timestamps, intrinsics, registered, train, pixels,
-                                         depths, fixed, frames, factors, tau, config)
+        sparse = _shared_error_candidate(sparse, world_from_cam, timestamps, depth_ts, intrinsics, registered, train,
+                                         pixels, depths, fixed, frames, factors, tau, config)
     if frames is None or not config.joint_enabled:
         return sparse
     return _joint_candidate(sparse, world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score,
@@ -153,13 +153,13 @@ def _depth_timestamps(frames: list[dict[str, Any]]) -> np.ndarray:
     return np.array([float(r.get("depth_timestamp", r["timestamp"])) for r in frames])
 
 
-def _shared_error_candidate(kept: RefineOutcome, world_from_cam, timestamps, intrinsics, registered, train, pixels,
-                            depths, fixed, frames, factors, tau: float, config: RefineConfig) -> RefineOutcome:  # noqa: ANN001
+def _shared_error_candidate(kept: RefineOutcome, world_from_cam, timestamps, depth_ts, intrinsics, registered, train,
+                            pixels, depths, fixed, frames, factors, tau: float, config: RefineConfig
+                            ) -> RefineOutcome:  # noqa: ANN001
     """The bundle adjustment with the keypoints' shared per-frame error, when the odometry finds one
     (:mod:`stages.refine.shared_error`); it replaces the kept candidate when it passes the step guard and lowers
     the dense depth residual consistently over frame pairs (the held-aside keypoints share the error it models,
-    so they cannot judge it)."""
-    depth_ts = _depth_timestamps(frames)
+    so they cannot judge it). depth_ts: [N] the frames' depth timestamps."""
     apart = float(np.max(np.abs(depth_ts - timestamps))) + abs(tau)
     if apart > config.shared_error_max_apart_s:
         log.info("keypoints' shared error: not tested (depth up to %.1f ms apart from colour)", apart * 1000)

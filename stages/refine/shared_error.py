@@ -31,29 +31,16 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .factor_timing import rotation_disagreement
-from .pose_factors import PoseFactors
+from .pose_factors import PoseFactors, triangle_closures
 
 
 def rotation_closure(factors: PoseFactors) -> tuple[float | None, int]:
     """(median rotation angle in rad of M_xz^-1 M_yz M_xy over the triangles of edges (x, y), (y, z), (x, z)
     within each group of factors, number of triangles); None when there is none."""
-    angles = []
-    for group in np.unique(factors.group):
-        members = np.flatnonzero(factors.group == group)
-        index = {(int(factors.a[e]), int(factors.b[e])): e for e in members}
-        after: dict[int, list[int]] = {}
-        for x, y in index:
-            after.setdefault(x, []).append(y)
-        triangles = [(index[(x, y)], index[(y, z)], index[(x, z)])
-                     for x, ys in after.items() for y in ys for z in after.get(y, ()) if (x, z) in index]
-        if triangles:
-            xy, yz, xz = (np.array(t) for t in zip(*triangles))
-            M = factors.cam_b_from_cam_a
-            closure = np.linalg.inv(M[xz]) @ M[yz] @ M[xy]
-            angles.append(np.linalg.norm(Rotation.from_matrix(closure[:, :3, :3]).as_rotvec(), axis=1))
-    if not angles:
+    closure = triangle_closures(factors)
+    if not len(closure):
         return None, 0
-    angles = np.concatenate(angles)
+    angles = np.linalg.norm(Rotation.from_matrix(closure[:, :3, :3]).as_rotvec(), axis=1)
     return float(np.median(angles)), len(angles)
 
 

@@ -146,6 +146,6 @@ def test_the_shared_error_is_not_tested_where_depth_and_colour_were_taken_apart(
     kept = RefineOutcome(poses, "bundle", None, None, None, "kept")
     factors = _gap_factors(_chain_poses(30), 0.01, seed=0)
     frames = [{"timestamp": float(t), "depth_timestamp": float(t) + 0.01} for t in timestamps]
-    out = _shared_error_candidate(kept, poses, timestamps, np.tile(INTRINSICS, (30, 1)), np.ones(30, bool), None,
-                                  None, None, None, frames, factors, 0.0, RefineConfig())
+    out = _shared_error_candidate(kept, poses, timestamps, timestamps + 0.01, np.tile(INTRINSICS, (30, 1)),
+                                  np.ones(30, bool), None, None, None, None, frames, factors, 0.0, RefineConfig())
     assert out is kept  # 10 ms apart: the odometry's disagreement is not laid on the keypoints
