@@ -29,8 +29,9 @@ at any omega); points are world coordinates.
 
 Solver (chosen by measurement on a shared 2-core CPU, 30 frames x ~260 observations, poses perturbed
 by up to 2 deg / 5 cm, Huber loss):
-- ``"lm"`` (default): our Levenberg-Marquardt with the Schur complement on the points, vectorised in
-  numpy/scipy.sparse, robust loss by iteratively reweighted least squares per residual block.
+- ``"lm"`` (default): our Levenberg-Marquardt with the Schur complement on the points (chunked dense
+  products, :mod:`stages.refine.schur`), vectorised in numpy, robust loss by iteratively reweighted least
+  squares per residual block.
   Converges in 4 iterations to 0.08 deg / 0.36 cm max error (the noise floor: the same as from the
   true poses) in ~0.2 s. 200 frames x ~320 observations (7 windows of 40): ~1.5 s.
 - ``"scipy"``: ``scipy.optimize.least_squares`` (trf, ``x_scale="jac"``, lsmr) with our analytic sparse
@@ -64,6 +65,7 @@ from scipy.spatial.transform import Rotation
 
 from .config import LOSSES, SOLVERS, BundleConfig  # defined there so that reading them imports no scipy; re-exported
 from .pose_factors import PoseFactors, adjoint, left_errors, whitening
+from .schur import PointSchur
 from .tracks import Tracks
 
 logger = logging.getLogger("syncpose.refine")
@@ -312,6 +314,7 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig) -> tuple
     pt = problem.obs_point
     x = problem.x0.copy()
     cost = problem.cost(x, config)
+    schur = PointSchur((6 * f_idx[fo])[:, None] + np.arange(6), pt[fo], T, 6 * nf)
     lam, nu = 1e-4, 2.0
     if cost <= 1e-300:  # exact fit (noise-free inputs): nothing to improve
         return x, 0, "zero cost"
@@ -322,16 +325,13 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig) -> tuple
         w2 = w2 * problem.weight[:, None]
         w = np.stack([w2[:, 0], w2[:, 0], w2[:, 1]], 1)[:, :, None]  # [O x 3 x 1] row weights
         WJp, WJl = w * J_pose, w * J_point
-        Hpp_o = np.einsum("ori,orj->oij", J_pose[fo], WJp[fo])  # [O' x 6 x 6]
-        Hpl_o = np.einsum("ori,orj->oij", WJp[fo], J_point[fo])  # [O' x 6 x 3]
-        Hll = _sum_blocks(np.einsum("ori,orj->oij", J_point, WJl), pt, T)  # [T x 3 x 3]
-        gp = _sum_blocks(np.einsum("ori,or->oi", WJp[fo], res[fo]), f_idx[fo], nf).ravel()  # [6F]
-        gl = _sum_blocks(np.einsum("ori,or->oi", WJl, res), pt, T)  # [T x 3]
+        WJp_T = np.swapaxes(WJp[fo], 1, 2)  # batched matrix products: several times faster than einsum here
+        Hpp_o = WJp_T @ J_pose[fo]  # [O' x 6 x 6]
+        Hpl_o = WJp_T @ J_point[fo]  # [O' x 6 x 3]
+        Hll = _sum_blocks(np.swapaxes(J_point, 1, 2) @ WJl, pt, T)  # [T x 3 x 3]
+        gp = _sum_blocks((WJp_T @ res[fo][:, :, None])[:, :, 0], f_idx[fo], nf).ravel()  # [6F]
+        gl = _sum_blocks((np.swapaxes(WJl, 1, 2) @ res[:, :, None])[:, :, 0], pt, T)  # [T x 3]
         Hpp = scipy.linalg.block_diag(*_sum_blocks(Hpp_o, f_idx[fo], nf)) if nf else np.zeros((0, 0))
-        rows = (6 * f_idx[fo])[:, None, None] + np.arange(6)[None, :, None]
-        cols = (3 * pt[fo])[:, None, None] + np.arange(3)[None, None, :]
-        rows, cols = np.broadcast_to(rows, Hpl_o.shape).ravel(), np.broadcast_to(cols, Hpl_o.shape).ravel()
-        Hpl = csr_matrix((Hpl_o.ravel(), (rows, cols)), shape=(6 * nf, 3 * T))
         if problem.factors is not None:
             _add_factor_terms(problem, x, config, Hpp, gp)
         diag_p = np.maximum(np.diag(Hpp), 1e-9)
@@ -340,14 +340,14 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig) -> tuple
             Hll_d = Hll.copy()
             Hll_d[:, [0, 1, 2], [0, 1, 2]] += lam * diag_l
             Hll_inv = np.linalg.inv(Hll_d)  # [T x 3 x 3]
-            Y = Hpl @ _block_diag_sparse(Hll_inv)  # [6F x 3T]
-            S = Hpp + np.diag(lam * diag_p) - (Y @ Hpl.T).toarray()
-            rhs = -gp + Y @ gl.ravel()
+            reduction, reduced_g = schur.reduce(Hpl_o, Hll_inv, gl)
+            S = Hpp + np.diag(lam * diag_p) - reduction
+            rhs = -gp + reduced_g
             try:  # cho_factor: scipy 1.17's solve(assume_a="pos") is ~30x slower at this size
                 dp = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), rhs) if nf else np.zeros(0)
             except (np.linalg.LinAlgError, ValueError):
                 dp = np.linalg.lstsq(S, rhs, rcond=None)[0]
-            dl = -np.einsum("tij,tj->ti", Hll_inv, gl + (Hpl.T @ dp).reshape(T, 3))
+            dl = -np.einsum("tij,tj->ti", Hll_inv, gl + schur.transpose_times(Hpl_o, dp))
             step = np.concatenate([dp, dl.ravel()])
             x_new = x + step
             new_cost = problem.cost(x_new, config)
@@ -393,15 +393,6 @@ def _add_factor_terms(problem: _WindowProblem, x: np.ndarray, config: BundleConf
             ok = problem.free[fr1] & problem.free[fr2]
             blocks = w[ok, None, None] * np.einsum("eri,erj->eij", J1[ok], J2[ok])
             np.add.at(H_blocks, (idx[fr1[ok]], slice(None), idx[fr2[ok]], slice(None)), blocks)
-
-
-def _block_diag_sparse(blocks: np.ndarray) -> csr_matrix:
-    """[T x 3 x 3] -> the [3T x 3T] block-diagonal CSR matrix."""
-    T = len(blocks)
-    rows = (3 * np.arange(T))[:, None, None] + np.arange(3)[None, :, None]
-    cols = (3 * np.arange(T))[:, None, None] + np.arange(3)[None, None, :]
-    rows, cols = np.broadcast_to(rows, blocks.shape).ravel(), np.broadcast_to(cols, blocks.shape).ravel()
-    return csr_matrix((blocks.ravel(), (rows, cols)), shape=(3 * T, 3 * T))
 
 
 def _invert(T: np.ndarray) -> np.ndarray:

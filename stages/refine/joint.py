@@ -61,14 +61,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
-from scipy.sparse import csr_matrix
 from scipy.spatial.transform import Rotation
 
 from stages.common.progress import track as progress_bar
 
 from .bundle import (
     MIN_POINT_DEPTH_M,
-    _block_diag_sparse,
     _fixed_mask,
     _initial_points,
     _invert,
@@ -78,6 +76,7 @@ from .bundle import (
     _track_filter,
 )
 from .config import BundleConfig, JointConfig  # BundleConfig: re-exported, as before
+from .schur import PointSchur
 from .tracks import Tracks
 
 logger = logging.getLogger("syncpose.refine")
@@ -503,6 +502,10 @@ class _Window:
         self.resample_keypoint_depth(self.C, self.calib)
         cost0 = self.cost(self.C, self.X, self.calib, assoc)
         iterations = 0
+        ncam = 6 * F + NUM_CALIBRATION  # all frames of the window; held ones are dropped below
+        calib_rows = np.broadcast_to(6 * F + np.arange(NUM_CALIBRATION), (len(pt), NUM_CALIBRATION))
+        schur = PointSchur(np.concatenate([6 * self.obs_frame[:, None] + np.arange(6), calib_rows], 1), pt, T, ncam)
+        keep = np.concatenate([np.repeat(self.free, 6), np.ones(NUM_CALIBRATION, dtype=bool)])
         for it in range(1, self.config.max_iterations + 1):
             iterations = it
             if self.timestamps is not None:  # the local velocity from the current poses (held in the Jacobian)
@@ -526,7 +529,6 @@ class _Window:
                 J_cs[:, :, c] = (self.sparse(self.C, self.X, moved, False) - sres) / eps
                 if assoc is not None:
                     J_cd[:, c] = (self.dense_residuals(self.C, moved, assoc, False) - dres) / eps
-            ncam = 6 * F + NUM_CALIBRATION  # all frames of the window; held ones are dropped below
             H = np.zeros((ncam, ncam))
             g = np.zeros(ncam)
             # sparse: rows of [pose f (6) | calib (8)] per observation (observations are sorted by frame)
@@ -543,13 +545,10 @@ class _Window:
                 g[sl] += grad_f[fr, :6]
             H[6 * F:, 6 * F:] += per_frame[:, 6:, 6:].sum(0)
             g[6 * F:] += grad_f[:, 6:].sum(0)
-            Hll = _sum_blocks(np.einsum("ori,orj->oij", J_point, W * J_point), pt, T)
-            gl = _sum_blocks(np.einsum("ori,or->oi", W * J_point, sres), pt, T)
-            Hcl_o = np.einsum("ori,orj->oij", W * Jc_all, J_point)  # [O x 14 x 3]
-            rows = np.concatenate([6 * f[:, None] + np.arange(6), np.broadcast_to(6 * F + np.arange(8), (len(f), 8))], 1)
-            r_idx = np.broadcast_to(rows[:, :, None], Hcl_o.shape).ravel()
-            c_idx = np.broadcast_to((3 * pt)[:, None, None] + np.arange(3)[None, None, :], Hcl_o.shape).ravel()
-            Hcl = csr_matrix((Hcl_o.ravel(), (r_idx, c_idx)), shape=(ncam, 3 * T))
+            WJl_T = np.swapaxes(W * J_point, 1, 2)  # batched matrix products: several times faster than einsum
+            Hll = _sum_blocks(WJl_T @ J_point, pt, T)
+            gl = _sum_blocks((WJl_T @ sres[:, :, None])[:, :, 0], pt, T)
+            Hcl_o = np.swapaxes(W * Jc_all, 1, 2) @ J_point  # [O x 14 x 3]
             # dense: rows of [pose i (6) | pose j (6) | calib (8)] per residual
             if assoc is not None:
                 Jd = np.concatenate([J_i, J_j, J_cd], 1)  # [R x 20]
@@ -565,23 +564,24 @@ class _Window:
             H[6 * F:, 6 * F:] += self.prior_info
             g[6 * F:] += self.prior_info @ diff
             # keep the free poses and the calibration
-            keep = np.concatenate([np.repeat(self.free, 6), np.ones(NUM_CALIBRATION, dtype=bool)])
-            H, g, Hcl = H[np.ix_(keep, keep)], g[keep], Hcl[np.flatnonzero(keep)]
+            H, g = H[np.ix_(keep, keep)], g[keep]
             diag_c = np.maximum(np.diag(H), 1e-9)
             diag_l = np.maximum(np.einsum("tii->ti", Hll), 1e-9)
             while True:
                 Hll_d = Hll.copy()
                 Hll_d[:, [0, 1, 2], [0, 1, 2]] += lam * diag_l
                 Hll_inv = np.linalg.inv(Hll_d)
-                Y = Hcl @ _block_diag_sparse(Hll_inv)
-                reduced = H - (Y @ Hcl.T).toarray()
+                reduction, reduced_g = schur.reduce(Hcl_o, Hll_inv, gl)
+                reduced = H - reduction[np.ix_(keep, keep)]
                 S = reduced + np.diag(lam * diag_c)
-                rhs = -g + Y @ gl.ravel()
+                rhs = -g + reduced_g[keep]
                 try:
                     dc_all = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), rhs)
                 except (np.linalg.LinAlgError, ValueError):
                     dc_all = np.linalg.lstsq(S, rhs, rcond=None)[0]
-                dl = -np.einsum("tij,tj->ti", Hll_inv, gl + (Hcl.T @ dc_all).reshape(T, 3))
+                dc_full = np.zeros(ncam)
+                dc_full[keep] = dc_all
+                dl = -np.einsum("tij,tj->ti", Hll_inv, gl + schur.transpose_times(Hcl_o, dc_full))
                 C_new, X_new, calib_new = self.apply(dc_all[:6 * nf], dl, dc_all[6 * nf:])
                 new_cost = self.cost(C_new, X_new, calib_new, assoc)
                 if new_cost < cost:
