@@ -14,6 +14,7 @@ from stages.common import InputError
 from stages.common.feature_store import FeatureStore
 from stages.common.rgbd import Camera, load_depth, sample_depth
 from stages.features import FeatureConfig, detect_lifted, extract_sequence, rootsift
+from stages.features.rootsift import _sift
 
 
 def _store(rows: list[dict]) -> FeatureStore:
@@ -54,6 +55,49 @@ def test_adaptive_threshold_finds_keypoints_on_a_texture_poor_image() -> None:
     kp, pts, desc, _, thr = detect_lifted(grey, depth, cam, adaptive)
     assert len(kp) > n_fixed and thr < adaptive.contrast_threshold
     np.testing.assert_allclose(pts[:, 2], 2.0, atol=1e-6)
+
+
+def _texture_poor(noise: float = 4.0) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    grey = np.full((240, 320), 128, np.uint8)
+    return cv2.GaussianBlur((grey + rng.normal(0, noise, grey.shape)).clip(0, 255).astype(np.uint8), (0, 0), 2)
+
+
+@pytest.mark.parametrize("threshold, noise", [(0.02, 32.0), (0.01, 16.0), (0.005, 8.0)])
+def test_a_lower_threshold_run_holds_the_higher_thresholds_detections(threshold: float, noise: float) -> None:
+    cv2.setNumThreads(1)
+    config = FeatureConfig()
+    grey = _texture_poor(noise)
+    direct = _sift(grey, threshold, config)
+    derived = _sift(grey, threshold / 2, config).at_threshold(threshold)
+    assert 20 < len(direct.order) < len(_sift(grey, threshold / 2, config).order)
+    np.testing.assert_array_equal(derived.pixels[derived.order], direct.pixels[direct.order])
+    np.testing.assert_array_equal(derived.descriptors[derived.order], direct.descriptors[direct.order])
+
+
+def test_climbing_threshold_costs_one_sift_run_and_finds_the_same(monkeypatch) -> None:
+    import sys
+
+    module = sys.modules["stages.features.rootsift"]  # the package re-exports a function of the same name
+
+    grey, depth = _texture_poor(), np.full((240, 320), 2.0, np.float32)
+    cam = Camera(320, 240, 260.0, 260.0, 159.5, 119.5)
+    config = FeatureConfig(min_keypoints=150)
+    runs: list[float] = []
+    real = module._sift
+
+    def counted(image, threshold, conf):
+        runs.append(threshold)
+        return real(image, threshold, conf)
+
+    monkeypatch.setattr(module, "_sift", counted)
+    stepwise = [detect_lifted(grey, depth, cam, config, start_threshold=0.01)]  # runs 0.01, then lower as needed
+    first = list(runs)
+    runs.clear()
+    climbing = detect_lifted(grey, depth, cam, config, start_threshold=2 * stepwise[0][4])
+    assert runs == [stepwise[0][4]] and first[-1] == stepwise[0][4] and len(first) >= 2
+    for a, b in zip(climbing, stepwise[0]):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_rootsift_is_unit_norm() -> None:
