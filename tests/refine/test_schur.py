@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+import stages.refine.schur as schur_module
 from stages.refine.schur import PointSchur
 
 
@@ -30,8 +31,10 @@ def _problem(rng: np.random.Generator, frames: int, points: int, shared_rows: in
     return rows, obs_point, size, blocks, Hll_inv
 
 
+@pytest.mark.parametrize("advantage", [0.0, 30.0, 1e12])  # all sparse, the default mix, all dense chunks
 @pytest.mark.parametrize("shared_rows", [0, 8])
-def test_reduction_matches_dense_products(shared_rows: int) -> None:
+def test_reduction_matches_dense_products(shared_rows: int, advantage: float, monkeypatch) -> None:
+    monkeypatch.setattr(schur_module, "DENSE_ADVANTAGE", advantage)
     rng = np.random.default_rng(3)
     frames, points = 20, 600
     rows, obs_point, size, blocks, Hll_inv = _problem(rng, frames, points, shared_rows)
@@ -43,6 +46,10 @@ def test_reduction_matches_dense_products(shared_rows: int) -> None:
     for p in range(points):
         inverse[3 * p:3 * p + 3, 3 * p:3 * p + 3] = Hll_inv[p]
     schur = PointSchur(rows, obs_point, points, size, chunk_points=64)
+    if advantage == 0.0:
+        assert not schur.chunks
+    if advantage == 1e12:
+        assert not len(schur.sparse_obs)
     reduction, rhs = schur.reduce(blocks, Hll_inv, gl)
     np.testing.assert_allclose(reduction, dense @ inverse @ dense.T, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(rhs, dense @ inverse @ gl.ravel(), rtol=1e-10, atol=1e-10)
