@@ -65,7 +65,7 @@ from scipy.spatial.transform import Rotation
 
 from .config import LOSSES, SOLVERS, BundleConfig  # defined there so that reading them imports no scipy; re-exported
 from .pose_factors import PoseFactors, adjoint, left_errors, whitening
-from .schur import PointSchur
+from .schur import PointSchur, sum_blocks
 from .tracks import Tracks
 
 logger = logging.getLogger("syncpose.refine")
@@ -294,13 +294,6 @@ class _WindowProblem:
         return out
 
 
-def _sum_blocks(values: np.ndarray, index: np.ndarray, count: int) -> np.ndarray:
-    """Sum [O x a x b] blocks into [count x a x b] by index [O]."""
-    flat = values.reshape(len(values), -1)
-    out = np.stack([np.bincount(index, flat[:, j], minlength=count) for j in range(flat.shape[1])], 1)
-    return out.reshape((count,) + values.shape[1:])
-
-
 def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig) -> tuple[np.ndarray, int, str]:
     """Minimise the robust cost of ``problem`` from x0. Returns (x, iterations, reason it stopped).
 
@@ -314,10 +307,10 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig) -> tuple
     pt = problem.obs_point
     x = problem.x0.copy()
     cost = problem.cost(x, config)
-    schur = PointSchur((6 * f_idx[fo])[:, None] + np.arange(6), pt[fo], T, 6 * nf)
     lam, nu = 1e-4, 2.0
     if cost <= 1e-300:  # exact fit (noise-free inputs): nothing to improve
         return x, 0, "zero cost"
+    schur = PointSchur((6 * f_idx[fo])[:, None] + np.arange(6), pt[fo], T, 6 * nf)
     reason = "max_iterations"
     for it in range(1, config.max_iterations + 1):
         res, J_pose, J_point = problem.blocks(x)
@@ -328,10 +321,10 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig) -> tuple
         WJp_T = np.swapaxes(WJp[fo], 1, 2)  # batched matrix products: several times faster than einsum here
         Hpp_o = WJp_T @ J_pose[fo]  # [O' x 6 x 6]
         Hpl_o = WJp_T @ J_point[fo]  # [O' x 6 x 3]
-        Hll = _sum_blocks(np.swapaxes(J_point, 1, 2) @ WJl, pt, T)  # [T x 3 x 3]
-        gp = _sum_blocks((WJp_T @ res[fo][:, :, None])[:, :, 0], f_idx[fo], nf).ravel()  # [6F]
-        gl = _sum_blocks((np.swapaxes(WJl, 1, 2) @ res[:, :, None])[:, :, 0], pt, T)  # [T x 3]
-        Hpp = scipy.linalg.block_diag(*_sum_blocks(Hpp_o, f_idx[fo], nf)) if nf else np.zeros((0, 0))
+        Hll = sum_blocks(np.swapaxes(J_point, 1, 2) @ WJl, pt, T)  # [T x 3 x 3]
+        gp = sum_blocks((WJp_T @ res[fo][:, :, None])[:, :, 0], f_idx[fo], nf).ravel()  # [6F]
+        gl = sum_blocks((np.swapaxes(WJl, 1, 2) @ res[:, :, None])[:, :, 0], pt, T)  # [T x 3]
+        Hpp = scipy.linalg.block_diag(*sum_blocks(Hpp_o, f_idx[fo], nf)) if nf else np.zeros((0, 0))
         if problem.factors is not None:
             _add_factor_terms(problem, x, config, Hpp, gp)
         diag_p = np.maximum(np.diag(Hpp), 1e-9)

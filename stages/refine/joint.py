@@ -72,11 +72,10 @@ from .bundle import (
     _invert,
     _rho,
     _skew,
-    _sum_blocks,
     _track_filter,
 )
 from .config import BundleConfig, JointConfig  # BundleConfig: re-exported, as before
-from .schur import PointSchur
+from .schur import PointSchur, sum_blocks
 from .tracks import Tracks
 
 logger = logging.getLogger("syncpose.refine")
@@ -546,8 +545,8 @@ class _Window:
             H[6 * F:, 6 * F:] += per_frame[:, 6:, 6:].sum(0)
             g[6 * F:] += grad_f[:, 6:].sum(0)
             WJl_T = np.swapaxes(W * J_point, 1, 2)  # batched matrix products: several times faster than einsum
-            Hll = _sum_blocks(WJl_T @ J_point, pt, T)
-            gl = _sum_blocks((WJl_T @ sres[:, :, None])[:, :, 0], pt, T)
+            Hll = sum_blocks(WJl_T @ J_point, pt, T)
+            gl = sum_blocks((WJl_T @ sres[:, :, None])[:, :, 0], pt, T)
             Hcl_o = np.swapaxes(W * Jc_all, 1, 2) @ J_point  # [O x 14 x 3]
             # dense: rows of [pose i (6) | pose j (6) | calib (8)] per residual
             if assoc is not None:

@@ -27,6 +27,13 @@ DENSE_ADVANTAGE = 30.0  # how much more work per entry a chunk's dense product m
 SPAN_CLASSES = np.array([24, 72, 192, 480])  # row distances (6 rows a frame: 4, 12, 32, 80 frames)
 
 
+def sum_blocks(values: np.ndarray, index: np.ndarray, count: int) -> np.ndarray:
+    """Sum [O x a x b] blocks into [count x a x b] by index [O]."""
+    flat = values.reshape(len(values), -1)
+    out = np.stack([np.bincount(index, flat[:, j], minlength=count) for j in range(flat.shape[1])], 1)
+    return out.reshape((count,) + values.shape[1:])
+
+
 class PointSchur:
     """Schur elimination of the point blocks for a fixed observation structure.
 
@@ -109,8 +116,4 @@ class PointSchur:
 
     def transpose_times(self, blocks: np.ndarray, x: np.ndarray) -> np.ndarray:
         """blocks [O x k x 3], x [size] -> Hpl^T x as [T x 3]."""
-        per_obs = np.einsum("oki,ok->oi", blocks, x[self.rows])
-        out = np.zeros((self.num_points, 3))
-        for c in range(3):
-            out[:, c] = np.bincount(self.points, per_obs[:, c], minlength=self.num_points)
-        return out
+        return sum_blocks(np.einsum("oki,ok->oi", blocks, x[self.rows]), self.points, self.num_points)
