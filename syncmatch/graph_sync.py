@@ -776,6 +776,7 @@ def robust_synchronize(
     transforms: torch.Tensor,
     confidence: torch.Tensor,
     config: RobustSyncConfig = RobustSyncConfig(),
+    verified: torch.Tensor | None = None,
 ) -> RobustSyncResult:
     """`synchronize_graph` with iterative re-weighting and dropping of inconsistent edges.
 
@@ -793,13 +794,21 @@ def robust_synchronize(
     Edges between two views with fewer than two other paths are hard to judge: at the ends of
     a window-3 chain a view has two edges, and which of two disagreeing ones is wrong is a guess.
 
-    pairs: [E x 2], transforms: [E x 4 x 4] cam_i_from_cam_j, confidence: [E] (>= 0)
+    `verified` marks edges that other evidence confirms (e.g. the two depth maps agree under the
+    edge's transform): without a closing short cycle they count as supported and enter the first
+    solve. Without it a long sequence's loop closures are all checked against the short edges'
+    solution alone, whose drift over thousands of frames can reject the right ones.
+
+    pairs: [E x 2], transforms: [E x 4 x 4] cam_i_from_cam_j, confidence: [E] (>= 0), verified:
+    [E] bool or None
     -> RobustSyncResult (world_from_cam [N x 4 x 4] float64, view 0 = identity; per-edge [E] outputs)
     """
     device = transforms.device
     conf_t = confidence.detach().double()
     if conf_t.shape != (pairs.shape[0],) or not bool(torch.isfinite(conf_t).all()) or bool((conf_t < 0).any()):
         raise SynchronizationError("confidence must be [E], finite and >= 0")
+    if verified is not None and tuple(verified.shape) != (pairs.shape[0],):
+        raise SynchronizationError(f"verified must be [E] = [{pairs.shape[0]}], got {tuple(verified.shape)}")
     # Validate and orient once; edge order is kept (nothing is filtered with unit confidences).
     pairs_c, trans_c, _ = canonical_edges(num_views, pairs, transforms, torch.ones_like(conf_t))
     a, b = (x.cpu().numpy() for x in pairs_c.unbind(1))
@@ -827,6 +836,8 @@ def robust_synchronize(
             counts = np.bincount(span[considered], minlength=2)
             short_span = int(np.flatnonzero(counts >= 0.5 * num_views).max(initial=1))
         status = _cycle_screen(num_views, a, b, trans_np, considered & (span <= short_span), config)
+        if verified is not None:  # independent evidence counts as a closing cycle
+            status[verified.detach().cpu().numpy().astype(bool) & considered & (status == 0)] = 1
         dropped = considered & ~_initial_edges(num_views, a, b, conf, status)
         weights = np.where(dropped, 0.0, conf)
         logger.debug("robust sync: %d edges supported by short cycles, %d contradicted, %d unknown; %d held back",

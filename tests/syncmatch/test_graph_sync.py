@@ -8,6 +8,8 @@ robust_synchronize 0.56-0.73 s. N = 4000: synchronize_graph 100-240 ms, CG 1.7-8
 robust_synchronize 0.63-1.6 s.
 """
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -18,10 +20,12 @@ from syncmatch.geometry import (
     make_transform,
     pose_errors,
     project_to_so3,
+    random_walk_poses,
     relative_transforms,
 )
 from syncmatch.graph_sync import (
     RobustSyncConfig,
+    RobustSyncResult,
     bridge_components,
     component_bridges,
     connected_components,
@@ -349,3 +353,39 @@ def test_robust_sync_keeps_a_clean_graph_and_never_disconnects():
         robust_synchronize(40, pairs[:-2], rel[:-2], conf[:-2])
     with pytest.raises(ValueError):
         RobustSyncConfig(readmit_factor=5.0)
+
+
+def test_verified_loop_closures_survive_a_drifting_chain() -> None:
+    """Window edges with a consistent bias (their short cycles close) drift 30 deg over 600 views; exact loop
+    closures half the sequence apart disagree with that drift and are held back for good, unless something
+    else (the depth maps) verified them: then they enter the first solve and remove the drift."""
+    g = torch.Generator().manual_seed(3)
+    n = 600
+    truth = random_walk_poses(n, g)
+    window = [(i, i + d) for i in range(n) for d in (1, 2) if i + d < n]
+    loops = [(i, i + 300) for i in range(0, 300, 10)]
+    pairs = torch.tensor(window + loops)
+    rel = relative_transforms(truth.double(), pairs)
+    bias = axis_angle_to_matrix(torch.tensor([0.0, 0.0, math.radians(0.05)], dtype=torch.float64))
+    span = (pairs[:, 1] - pairs[:, 0]).tolist()
+    for k in range(len(window)):
+        rel[k, :3, :3] = rel[k, :3, :3] @ torch.linalg.matrix_power(bias, span[k])
+    noise = axis_angle_to_matrix(torch.randn(len(pairs), 3, generator=g, dtype=torch.float64) * math.radians(0.2))
+    rel[:, :3, :3] = rel[:, :3, :3] @ noise
+    rel[:, :3, 3] += torch.randn(len(pairs), 3, generator=g, dtype=torch.float64) * 0.005
+    conf = torch.ones(len(pairs), dtype=torch.float64)
+    verified = torch.zeros(len(pairs), dtype=torch.bool)
+    verified[len(window):] = True
+
+    def worst_position_error(result: RobustSyncResult) -> float:
+        est = torch.linalg.inv(result.world_from_cam[0]) @ result.world_from_cam
+        ref = torch.linalg.inv(truth[0].double()) @ truth.double()
+        return float((est[:, :3, 3] - ref[:, :3, 3]).norm(dim=1).max())
+
+    plain = robust_synchronize(n, pairs, rel, conf)
+    trusted = robust_synchronize(n, pairs, rel, conf, verified=verified)
+    assert bool(plain.dropped[len(window):].all())  # the failure the flag is for
+    assert not bool(trusted.dropped[len(window):].any())
+    assert worst_position_error(trusted) < 0.1 < 0.5 < worst_position_error(plain)
+    with pytest.raises(SynchronizationError, match="verified must be"):
+        robust_synchronize(n, pairs, rel, conf, verified=verified[:-1])
