@@ -215,6 +215,7 @@ class SyncStep(EstimatorStep):
 
         def work(fp: str) -> UnitResult:
             from stages.common.registration import pair_rows
+            from stages.sync.depth_witness import DepthWitness
             from stages.sync.sync import synchronize_sequence
 
             start = time.perf_counter()
@@ -224,9 +225,12 @@ class SyncStep(EstimatorStep):
             regs = _registrations(table)
             cameras = np.stack([frames.column(c).to_numpy().astype(np.float64)
                                 for c in ("width", "height", "fx", "fy", "cx", "cy")], axis=1)
+            sync = self.conf.sync
+            witness = DepthWitness(frames.to_pylist(), tolerance=sync.depth_check_tolerance,
+                                   floor_m=sync.depth_check_floor_m, samples=sync.depth_check_samples)
             outcome = synchronize_sequence(store, frames.column("timestamp").to_numpy(), cameras, regs,
                                            table.column("kind").to_pylist(), self.conf.match.registration,
-                                           self.conf.sync, seed=self.ctx.config.seed)
+                                           sync, seed=self.ctx.config.seed, witness=witness)
             matches_path = layout.matches(self.label, "sync", sequence)
             _, offsets = write_matches(matches_path, [r.matches for r in outcome.registrations])
             pairs = pair_rows(outcome.registrations, sequence, outcome.kinds,
@@ -361,8 +365,8 @@ def calibration_columns(outcome: RefineOutcome) -> dict[str, Any]:
 
 
 QUALITY_FROM_SYNC = ("num_frames", "min_pairs", "share_with_min_pairs", "median_residual_m", "median_residual_deg",
-                     "loops_proposed", "loops_accepted", "loops_rejected", "pairs_dropped_by_sync", "components",
-                     "frames_interpolated")
+                     "loops_proposed", "loops_accepted", "loops_rejected", "pairs_dropped_by_sync",
+                     "pairs_rejected_by_depth", "components", "frames_interpolated")
 
 
 def estimator_steps(ctx: RunContext, pass_: int = 0) -> list[EstimatorStep]:

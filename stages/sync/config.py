@@ -30,6 +30,16 @@ class SyncStageConfig:
     # it catches registrations of the wrong place, not drift).
     long_max_rotation_deg: float = 10.0
     long_max_translation_m: float = 0.3
+    # Longer pairs are checked against their depth maps (stages.sync.depth_witness): rejected when fewer than
+    # this share of depth pixels agree (within depth_check_tolerance * depth + depth_check_floor_m) under
+    # the pair's transform, verified (trusted from the first solve, exempt from the gate above) otherwise.
+    # The share needed is lowered to depth_check_margin below the short pairs' median agreement where that
+    # is lower (a noisy sensor). 0 disables the check.
+    depth_check_min_agreement: float = 0.9
+    depth_check_margin: float = 0.05
+    depth_check_tolerance: float = 0.06
+    depth_check_floor_m: float = 0.02
+    depth_check_samples: int = 1500
     gart_schedule: tuple[float, ...] = (10.0,)
     loop_per_frame: int = 1
     loop_min_gap: int = 30
@@ -48,6 +58,14 @@ class SyncStageConfig:
         self.gart_schedule = tuple(float(v) for v in self.gart_schedule)
         if self.bridge_step not in BRIDGE_STEPS:
             raise ValueError(f"sync: bridge_step must be one of {BRIDGE_STEPS}, got {self.bridge_step!r}")
+        if not 0.0 <= self.depth_check_min_agreement <= 1.0:
+            raise ValueError(f"sync: depth_check_min_agreement must be in [0, 1], got {self.depth_check_min_agreement}")
+        if not 0.0 <= self.depth_check_margin < 1.0:
+            raise ValueError(f"sync: depth_check_margin must be in [0, 1), got {self.depth_check_margin}")
+        if self.depth_check_tolerance <= 0 or self.depth_check_floor_m < 0 or self.depth_check_samples < 50:
+            raise ValueError("sync: depth_check_tolerance must be > 0, depth_check_floor_m >= 0 and "
+                             f"depth_check_samples >= 50, got {self.depth_check_tolerance}, "
+                             f"{self.depth_check_floor_m}, {self.depth_check_samples}")
         if self.bridge_velocity_frames < 0:
             raise ValueError(f"sync: bridge_velocity_frames must be >= 0, got {self.bridge_velocity_frames}")
 

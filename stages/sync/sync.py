@@ -9,6 +9,9 @@
 3. GART (the paper's refinement step): every candidate pair is matched again with
    D = D_cos + lambda * ||x_i - x_j|| on world coordinates from the current poses, registered, and the
    graph synchronized again; one step per lambda of ``gart_schedule``.
+
+Before every solve, pairs more than ``short_span`` frames apart are checked against their depth maps
+(:mod:`.depth_witness`): those the depth maps contradict are rejected, those they confirm are verified.
 """
 
 from __future__ import annotations
@@ -25,24 +28,29 @@ from stages.common.registration import PairRegistration, RegistrationConfig, reg
 import syncmatch
 
 from .config import SyncStageConfig  # defined there (no torch); re-exported
+from .depth_witness import DEPTH_REJECTION, DepthWitness, agreement_threshold, witness_long_pairs
 
 log = logging.getLogger("syncpose.sync")
 
 
 @dataclass
 class Graph:
-    """Accepted pairs: (i, j) [E x 2], cam_i_from_cam_j [E x 4 x 4], confidence [E]."""
+    """Accepted pairs: (i, j) [E x 2], cam_i_from_cam_j [E x 4 x 4], confidence [E]; verified [E] bool (None:
+    none): pairs their depth maps confirm (stages.sync.depth_witness)."""
 
     pairs: np.ndarray
     transforms: np.ndarray
     confidence: np.ndarray
+    verified: np.ndarray | None = None
 
     @classmethod
-    def from_registrations(cls, regs: list[PairRegistration]) -> Graph:
-        good = [r for r in regs if r.accepted and r.confidence > 0]
-        return cls(np.array([[r.i, r.j] for r in good], dtype=np.int64).reshape(-1, 2),
-                   np.array([r.cam_i_from_cam_j for r in good], dtype=np.float64).reshape(-1, 4, 4),
-                   np.array([r.confidence for r in good], dtype=np.float64))
+    def from_registrations(cls, regs: list[PairRegistration], verified: np.ndarray | None = None) -> Graph:
+        """verified: [R] bool per registration (None: none verified)."""
+        good = [k for k, r in enumerate(regs) if r.accepted and r.confidence > 0]
+        return cls(np.array([[regs[k].i, regs[k].j] for k in good], dtype=np.int64).reshape(-1, 2),
+                   np.array([regs[k].cam_i_from_cam_j for k in good], dtype=np.float64).reshape(-1, 4, 4),
+                   np.array([regs[k].confidence for k in good], dtype=np.float64),
+                   None if verified is None else np.asarray(verified, dtype=bool)[good])
 
 
 @dataclass
@@ -77,6 +85,7 @@ def solve(num_frames: int, graph: Graph, config: SyncStageConfig) -> Solution:
     pairs = torch.from_numpy(local[graph.pairs])
     transforms = torch.from_numpy(graph.transforms)
     conf = torch.from_numpy(graph.confidence)
+    verified = np.zeros(num_edges, bool) if graph.verified is None else graph.verified
     labels, bridges = syncmatch.component_bridges(len(nodes), pairs, conf)
     components = int(labels.max()) + 1
     sizes = np.bincount(labels)
@@ -92,11 +101,13 @@ def solve(num_frames: int, graph: Graph, config: SyncStageConfig) -> Solution:
         sub[members] = np.arange(len(members))
         c_pairs = torch.from_numpy(sub[pairs[edges].numpy()])
         c_trans, c_conf = transforms[edges], conf[edges].clone()
-        rejected = _long_edges_against_short(len(members), c_pairs, c_trans, c_conf, config)
+        c_verified = verified[edges]
+        rejected = _long_edges_against_short(len(members), c_pairs, c_trans, c_conf, config) & ~c_verified
         if rejected.any():
             c_conf[torch.from_numpy(rejected)] = 0.0
             log.info("%d of %d long pairs disagree with the short-pair solution; not used", int(rejected.sum()), len(edges))
-        result = syncmatch.robust_synchronize(len(members), c_pairs, c_trans, c_conf, config.robust())
+        result = syncmatch.robust_synchronize(len(members), c_pairs, c_trans, c_conf, config.robust(),
+                                              verified=torch.from_numpy(c_verified))
         world[members] = result.world_from_cam.numpy()
         dropped[edges] = result.dropped.numpy() | rejected
     solved = sizes[labels] >= 2
@@ -217,14 +228,29 @@ class SyncOutcome:
 
 
 def synchronize_sequence(store: FeatureStore, timestamps: np.ndarray, cameras: np.ndarray, regs: list[PairRegistration],
-                         kinds: list[str], registration: RegistrationConfig, config: SyncStageConfig, seed: int = 0
-                         ) -> SyncOutcome:
+                         kinds: list[str], registration: RegistrationConfig, config: SyncStageConfig, seed: int = 0,
+                         witness: DepthWitness | None = None) -> SyncOutcome:
     """Robust sync -> pose-based loops -> GART steps -> poses for every frame (see module docstring).
 
-    cameras: [N x 6] (width, height, fx, fy, cx, cy) per frame.
+    cameras: [N x 6] (width, height, fx, fy, cx, cy) per frame; witness: the sequence's depth maps, which
+    check every long pair before each solve (None: no depth check).
     """
     n = store.num_frames
-    solution = solve(n, Graph.from_registrations(regs), config)
+    check = witness is not None and config.depth_check_min_agreement > 0
+    min_span = config.short_span if config.short_span is not None else 0
+    threshold, reference = config.depth_check_min_agreement, None
+    if check and min_span > 0:
+        threshold, reference = agreement_threshold(regs, witness, min_span, config.depth_check_min_agreement,
+                                                   config.depth_check_margin)
+
+    def checked(regs: list[PairRegistration]) -> tuple[list[PairRegistration], Graph]:
+        if not check:
+            return regs, Graph.from_registrations(regs)
+        regs, verified = witness_long_pairs(regs, witness, min_span, threshold)
+        return regs, Graph.from_registrations(regs, verified)
+
+    regs, graph = checked(regs)
+    solution = solve(n, graph, config)
     loops_proposed = 0
     candidates = {(r.i, r.j): k for r, k in zip(regs, kinds)}
     if n >= config.loop_min_frames and solution.registered.sum() >= 2:
@@ -236,9 +262,9 @@ def synchronize_sequence(store: FeatureStore, timestamps: np.ndarray, cameras: n
             lam = config.gart_schedule[0] if config.gart_schedule else 0.0
             new = register_pairs(store, loops, registration, solution.world_from_cam, lam, seed=seed + 7)
             loops_proposed = len(new)
-            regs = regs + new
             kinds = kinds + ["loop"] * len(new)
-            solution = solve(n, Graph.from_registrations(regs), config)
+            regs, graph = checked(regs + new)
+            solution = solve(n, graph, config)
     items = list(zip(regs, kinds))
     for step, lam in enumerate(config.gart_schedule):
         usable = [k for k, (r, kind) in enumerate(items) if (kind != "loop" or step > 0)
@@ -255,9 +281,15 @@ def synchronize_sequence(store: FeatureStore, timestamps: np.ndarray, cameras: n
             old, kind = items[k]
             if fresh.accepted or not old.accepted:  # a pair GART cannot register keeps its earlier result
                 items[k] = (fresh, kind)
-        solution = solve(n, Graph.from_registrations([r for r, _ in items]), config)
+        fresh_regs, graph = checked([r for r, _ in items])
+        items = [(r, kind) for r, (_, kind) in zip(fresh_regs, items)]
+        solution = solve(n, graph, config)
     regs = [r for r, _ in items]
     kinds = [k for _, k in items]
+    if check:
+        log.info("depth check: %d long pairs rejected (fewer than %.0f%% of depth pixels agree; the short pairs' "
+                 "median %s)", sum(bool(r.reason and r.reason.startswith(DEPTH_REJECTION)) for r in regs),
+                 100 * threshold, "n/a" if reference is None else f"{reference:.0%}")
     graph = Graph.from_registrations(regs)
     poses, kind = fill_unregistered(solution, timestamps)
     degree = np.zeros(n)
@@ -283,6 +315,10 @@ def synchronize_sequence(store: FeatureStore, timestamps: np.ndarray, cameras: n
         "loops_accepted": sum(r.accepted and k in loop_kinds for r, k in zip(regs, kinds)),
         "loops_rejected": sum((not r.accepted) and k in loop_kinds for r, k in zip(regs, kinds)),
         "pairs_dropped_by_sync": int(solution.dropped.sum()),
+        "pairs_rejected_by_depth": sum(bool(r.reason and r.reason.startswith(DEPTH_REJECTION)) for r in regs)
+        if check else None,
+        "depth_check_threshold": threshold if check else None,
+        "short_pair_depth_agreement": reference,
         "components": int(solution.components),
         "frames_interpolated": int(sum(k == "interpolated" for k in kind)),
     }

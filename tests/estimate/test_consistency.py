@@ -48,7 +48,8 @@ def test_a_quality_manifest_from_before_the_check_reads_it_as_null(tmp_path: Pat
     import pyarrow.parquet as pq
 
     table = pq.read_table(path)
-    added = ["depth_agreement", "poses_from_pass", "depth_residual", "depth_residual_rejected"]
+    added = ["depth_agreement", "pairs_rejected_by_depth", "poses_from_pass", "depth_residual",
+             "depth_residual_rejected"]
     old = table.drop_columns(added).replace_schema_metadata(table.schema.metadata)
     pq.write_table(old, path)
     back = read_manifest(path, "quality")
