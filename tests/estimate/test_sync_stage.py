@@ -87,6 +87,28 @@ def test_consistent_wrong_long_pairs_do_not_outvote_the_short_ones() -> None:
     assert solution.dropped[len(short):].all() and not solution.dropped[:len(short)].any()
 
 
+def test_verified_long_pairs_skip_the_gate_that_a_drifting_chain_would_fail() -> None:
+    """Short pairs with a shared bias (their cycles close) drift 12 deg over 240 frames; the exact loop
+    closures disagree with that by more than the gate's 10 deg and are dropped, unless the depth maps verified
+    them: then they are used and the drift goes."""
+    n = 240
+    truth = random_walk_poses(n, torch.Generator().manual_seed(4), step_deg=1.0, step_m=0.02).numpy()
+    short = [(i, j) for i in range(n) for j in range(i + 1, min(n, i + 3))]
+    loops = [(i, i + 200) for i in range(0, 40, 4)]
+    pairs = np.array(short + loops)
+    rel = relative_transforms(torch.from_numpy(truth), torch.from_numpy(pairs)).numpy()
+    bias = axis_angle_to_matrix(torch.tensor([0.0, 0.0, np.radians(0.05)], dtype=torch.float64)).numpy()
+    for k, (i, j) in enumerate(short):
+        rel[k, :3, :3] = rel[k, :3, :3] @ np.linalg.matrix_power(bias, j - i)
+    verified = np.zeros(len(pairs), bool)
+    verified[len(short):] = True
+    plain = solve(n, Graph(pairs, rel, np.ones(len(pairs))), SyncStageConfig())
+    trusted = solve(n, Graph(pairs, rel, np.ones(len(pairs)), verified), SyncStageConfig())
+    assert plain.dropped[len(short):].all() and not trusted.dropped[len(short):].any()
+    assert _aligned_error(trusted.world_from_cam, truth, list(range(n))) < 0.5 * _aligned_error(
+        plain.world_from_cam, truth, list(range(n)))
+
+
 def test_two_components_with_a_long_pair_inside_one_are_bridged_not_an_error() -> None:
     # Seen on a real run: the short-pair check solved the short pairs of a graph that has several
     # components anyway, and that solve refused the disconnected graph.
