@@ -157,18 +157,19 @@ class RefineConfig:
     Defaults chosen on the accuracy benchmark's 17 synthetic sequences and the real TUM sample together
     (docs/refinement.md): windows of 200 frames (40-frame windows held too many frames fixed), a Cauchy
     loss, dense RGB-D odometry between neighbours as relative-pose factors, and the two-sided check with
-    ``min_gain`` -0.10: the refined poses are kept unless either held-aside error rises by more than 10%.
+    ``min_gain`` -0.15: the refined poses are kept unless either held-aside error rises by more than 15%.
     (The odometry pulls the poses a little away from the tracks' own optimum, which moves their held-aside
     errors by a few percent either way while the ATE drops by a quarter: with gap 4, covered_gap's pixel error
     rose 3.2% while its ATE fell 37%; a 2% gain was required while the tracks lost most observations, -1%
-    until 2026-12-23, -5% until 2026-12-24. Refused at 5%, with the pixel error up 7-10%, the bundle adjustment
-    was the best candidate all three times: real_low_texture 0.63 cm against 1.38 for the candidate kept
-    instead, the 1,000- and 2,000-frame long loops 1.75 / 0.95 cm against 1.94 / 0.97.)"""
+    until 2026-12-23, -5% until 2026-12-24. Refused at 5%, with the pixel error up 7-12.5%, the bundle
+    adjustment was the best candidate all four times: real_low_texture 0.63 cm against 1.38 for the candidate
+    kept instead, the long loops of 1,000 and 2,000 frames 1.75 / 0.95 / 1.44 cm against 1.94 / 0.97 / 2.26;
+    docs/refinement.md, "The held-aside tolerance".)"""
 
     method: str = "bundle"
     bundle: BundleConfig = field(default_factory=_refine_bundle)
     holdout_fraction: float = 0.15
-    min_gain: float = -0.10  # kept unless a held-aside error rises by more than 10% (docs/refinement.md)
+    min_gain: float = -0.15  # kept unless a held-aside error rises by more than 15% (docs/refinement.md)
     check: str = "both"
     max_step_change_m: float = 0.05  # between consecutive registered frames: the refinement may change the
     max_step_change_ratio: float = 0.5  # relative translation by at most this (+ this share of the step)
