@@ -19,27 +19,47 @@ import numpy as np
 from stages.common.rgbd import Camera, depth_grid, load_depth
 
 
+def lifted_depth_grid(depth: np.ndarray, camera: Camera, samples: int) -> np.ndarray:
+    """The valid depth pixels of a regular grid of about ``samples`` (:func:`depth_grid`), lifted into the
+    camera. depth: [H x W] metres (0 = invalid) -> [P x 3]"""
+    pixels, z = depth_grid(depth, samples)
+    return camera.lift(camera.undistort_pixels(pixels), z)
+
+
+def depths_seen(points: np.ndarray, depth: np.ndarray, camera: Camera, min_visible: float = 0.2
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Points in a camera's frame projected to its nearest pixels: (their depth [V], the depth measured there
+    [V]) for the V that land where the camera measured depth; None when fewer than ``min_visible`` of them do.
+
+    points: [P x 3], depth: [H x W] metres (0 = invalid)."""
+    front = points[:, 2] > 0.05
+    u = camera.fx * points[:, 0] / np.where(front, points[:, 2], 1.0) + camera.cx
+    v = camera.fy * points[:, 1] / np.where(front, points[:, 2], 1.0) + camera.cy
+    cols, rows = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
+    inside = front & (cols >= 0) & (cols < depth.shape[1]) & (rows >= 0) & (rows < depth.shape[0])
+    measured = np.zeros(len(points))
+    measured[inside] = depth[rows[inside], cols[inside]]
+    visible = inside & (measured > 0)
+    if visible.sum() < min_visible * len(points):
+        return None
+    return points[visible, 2], measured[visible]
+
+
+def share_within(predicted: np.ndarray, measured: np.ndarray, relative_tolerance: float, floor_m: float) -> float:
+    """Share of ``predicted`` [V] depths within ``relative_tolerance`` * measured + ``floor_m`` of ``measured`` [V]."""
+    return float((np.abs(predicted - measured) < relative_tolerance * measured + floor_m).mean())
+
+
 def warped_depths(depth_i: np.ndarray, depth_j: np.ndarray, camera: Camera, cam_i_from_cam_j: np.ndarray,
                   samples: int = 3000, min_visible: float = 0.2) -> tuple[np.ndarray, np.ndarray] | None:
     """Frame j's depth pixels moved into camera i: (predicted depth [V], depth i measured there [V]) for
     the V that land where i measured depth; None when fewer than ``min_visible`` of them (or < 50) do.
 
     depth_i, depth_j: [H x W] metres (0 = invalid); cam_i_from_cam_j: [4 x 4]."""
-    pixels, z = depth_grid(depth_j, samples)
-    if len(z) < 50:
+    points = lifted_depth_grid(depth_j, camera, samples)
+    if len(points) < 50:
         return None
-    points = camera.lift(camera.undistort_pixels(pixels), z) @ cam_i_from_cam_j[:3, :3].T + cam_i_from_cam_j[:3, 3]
-    front = points[:, 2] > 0.05
-    u = camera.fx * points[:, 0] / np.where(front, points[:, 2], 1.0) + camera.cx
-    v = camera.fy * points[:, 1] / np.where(front, points[:, 2], 1.0) + camera.cy
-    cols, rows = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
-    inside = front & (cols >= 0) & (cols < depth_i.shape[1]) & (rows >= 0) & (rows < depth_i.shape[0])
-    measured = np.zeros(len(z))
-    measured[inside] = depth_i[rows[inside], cols[inside]]
-    visible = inside & (measured > 0)
-    if visible.sum() < min_visible * len(z):
-        return None
-    return points[visible, 2], measured[visible]
+    return depths_seen(points @ cam_i_from_cam_j[:3, :3].T + cam_i_from_cam_j[:3, 3], depth_i, camera, min_visible)
 
 
 def pair_agreement(depth_i: np.ndarray, depth_j: np.ndarray, camera: Camera, cam_i_from_cam_j: np.ndarray,
@@ -51,8 +71,7 @@ def pair_agreement(depth_i: np.ndarray, depth_j: np.ndarray, camera: Camera, cam
     warped = warped_depths(depth_i, depth_j, camera, cam_i_from_cam_j, samples, min_visible)
     if warped is None:
         return None
-    predicted, measured = warped
-    return float((np.abs(predicted - measured) < relative_tolerance * measured + 0.01).mean())
+    return share_within(*warped, relative_tolerance, 0.01)
 
 
 def depth_agreement(frames: list[dict[str, Any]], world_from_cam: np.ndarray, registered: np.ndarray,

@@ -83,10 +83,10 @@ class PointSchur:
         self.sparse_obs = np.sort(np.concatenate(sparse_obs)) if sparse_obs else np.zeros(0, dtype=np.int64)
         if len(self.sparse_obs):
             sub_rows, sub_points = rows[self.sparse_obs], points[self.sparse_obs]
-            self._sparse_points, point_index = np.unique(sub_points, return_inverse=True)
+            sparse_points, point_index = np.unique(sub_points, return_inverse=True)
             r = np.broadcast_to(sub_rows[:, :, None], (len(sub_rows), self.k, 3)).ravel()
             c = np.broadcast_to((3 * point_index)[:, None, None] + np.arange(3), (len(sub_rows), self.k, 3)).ravel()
-            width = 3 * len(self._sparse_points)
+            width = 3 * len(sparse_points)
             # the CSR structure once: block entries that share a slot (a row every observation has) are summed
             slots, self._sparse_slot = np.unique(r * width + c, return_inverse=True)
             indptr = np.searchsorted(slots // width, np.arange(size + 1))

@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 
 from stages.common.registration import PairRegistration
-from stages.common.rgbd import Camera, depth_grid, load_depth
+from stages.common.rgbd import Camera, load_depth
+from stages.refine.consistency import depths_seen, lifted_depth_grid, share_within
 
 
 DEPTH_REJECTION = "depth maps disagree"  # how a rejected pair's reason starts
@@ -44,7 +45,7 @@ class _Frame:
 class DepthWitness:
     """Depth agreement of frame pairs under given transforms, over the frames manifest's depth maps.
 
-    The same test as :func:`stages.refine.consistency.warped_depths`: frame j's depth pixels on a regular grid
+    The test of :func:`stages.refine.consistency.warped_depths`: frame j's depth pixels on a regular grid
     of about ``samples`` are lifted, moved into camera i and projected to the nearest pixel; of those that
     land where i measured a depth (at least ``min_visible`` of them, else no verdict), the share within
     ``tolerance`` * depth + ``floor_m`` of i's depth agrees.
@@ -70,8 +71,7 @@ class DepthWitness:
         if frame is None:
             depth = load_depth(self.frames[k])
             camera = Camera.from_row(self.frames[k])
-            pixels, z = depth_grid(depth, self.samples)
-            frame = _Frame(depth, camera.lift(camera.undistort_pixels(pixels), z), camera)
+            frame = _Frame(depth, lifted_depth_grid(depth, camera, self.samples), camera)
             self._cached_bytes += depth.nbytes + frame.points.nbytes
         self._cache[k] = frame
         while self._cached_bytes > self.cache_bytes and len(self._cache) > 2:
@@ -83,22 +83,9 @@ class DepthWitness:
         target, source = self._frame(a), self._frame(b)
         if len(source.points) < 50:
             return None
-        points = source.points @ cam_a_from_cam_b[:3, :3].T + cam_a_from_cam_b[:3, 3]
-        z = points[:, 2]
-        front = z > 0.05
-        safe = np.where(front, z, 1.0)
-        cam = target.camera
-        cols = np.rint(cam.fx * points[:, 0] / safe + cam.cx).astype(np.int64)
-        rows = np.rint(cam.fy * points[:, 1] / safe + cam.cy).astype(np.int64)
-        height, width = target.depth.shape
-        inside = front & (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
-        measured = np.zeros(len(z))
-        measured[inside] = target.depth[rows[inside], cols[inside]]
-        visible = inside & (measured > 0)
-        if visible.sum() < self.min_visible * len(z):
-            return None
-        predicted, measured = z[visible], measured[visible]
-        return float((np.abs(predicted - measured) < self.tolerance * measured + self.floor_m).mean())
+        seen = depths_seen(source.points @ cam_a_from_cam_b[:3, :3].T + cam_a_from_cam_b[:3, 3], target.depth,
+                           target.camera, self.min_visible)
+        return None if seen is None else share_within(*seen, self.tolerance, self.floor_m)
 
     def agreement(self, i: int, j: int, cam_i_from_cam_j: np.ndarray) -> float | None:
         """Share of depth pixels that agree, the smaller of j moved into i and i moved into j; None when

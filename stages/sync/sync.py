@@ -286,10 +286,10 @@ def synchronize_sequence(store: FeatureStore, timestamps: np.ndarray, cameras: n
         solution = solve(n, graph, config)
     regs = [r for r, _ in items]
     kinds = [k for _, k in items]
+    rejected_by_depth = sum(bool(r.reason and r.reason.startswith(DEPTH_REJECTION)) for r in regs) if check else None
     if check:
         log.info("depth check: %d long pairs rejected (fewer than %.0f%% of depth pixels agree; the short pairs' "
-                 "median %s)", sum(bool(r.reason and r.reason.startswith(DEPTH_REJECTION)) for r in regs),
-                 100 * threshold, "n/a" if reference is None else f"{reference:.0%}")
+                 "median %s)", rejected_by_depth, 100 * threshold, "n/a" if reference is None else f"{reference:.0%}")
     graph = Graph.from_registrations(regs)
     poses, kind = fill_unregistered(solution, timestamps)
     degree = np.zeros(n)
@@ -315,8 +315,7 @@ def synchronize_sequence(store: FeatureStore, timestamps: np.ndarray, cameras: n
         "loops_accepted": sum(r.accepted and k in loop_kinds for r, k in zip(regs, kinds)),
         "loops_rejected": sum((not r.accepted) and k in loop_kinds for r, k in zip(regs, kinds)),
         "pairs_dropped_by_sync": int(solution.dropped.sum()),
-        "pairs_rejected_by_depth": sum(bool(r.reason and r.reason.startswith(DEPTH_REJECTION)) for r in regs)
-        if check else None,
+        "pairs_rejected_by_depth": rejected_by_depth,
         "depth_check_threshold": threshold if check else None,
         "short_pair_depth_agreement": reference,
         "components": int(solution.components),
