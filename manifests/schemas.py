@@ -101,6 +101,9 @@ EVALUATIONS = pa.schema(
     pa.field("rot_err_median_deg", pa.float64()),
     pa.field("trivial_ate_cm", pa.float64()),  # SE(3) ATE of a camera that never moves (RMS spread of gt)
     pa.field("trivial", pa.bool_()),  # the ATE is not clearly below the trivial reference
+    # clock check: the offset added to the estimate's timestamps that gives the lowest mean rotation error
+    pa.field("clock_offset_s", pa.float64()),
+    pa.field("rot_err_mean_at_clock_offset_deg", pa.float64()),
         pa.field("success", pa.bool_(), nullable=False),
         pa.field("error", pa.string()),  # why it could not be evaluated, null when it was
     ]
@@ -221,7 +224,8 @@ ADDED_COLUMNS: dict[str, frozenset[str]] = {
                           "calib_depth_scale", "calib_time_offset_s",
                           # keypoint fine-tuning's held-aside check
                           "adapt_holdout_pairs", "adapt_inliers_rootsift", "adapt_inliers_adapted",
-                          "adapt_residual_rootsift_m", "adapt_residual_adapted_m"})}
+                          "adapt_residual_rootsift_m", "adapt_residual_adapted_m"}),
+    "evaluations": frozenset({"clock_offset_s", "rot_err_mean_at_clock_offset_deg"})}
 
 #: Every manifest kind by name. Later stages register theirs with :func:`register_schema`.
 SCHEMAS: dict[str, pa.Schema] = {

@@ -14,7 +14,12 @@ The rules (DESIGN section 5):
    truth, the error of the estimated relative motion; RMSE of its translation (cm) and angle (deg).
 6. Rotation error: after one rotation alignment (the chordal L2 mean of R_gt R_est^T projected to
    SO(3)), the mean and median angle between true and estimated camera rotations (deg).
-7. Trivial reference: the SE(3) ATE of a camera that never moves (RMS distance of the true camera
+7. Clock check (a diagnostic, not ETH3D's): the constant offset within +-``clock_search_s`` that, added to the
+   estimate's timestamps, gives the lowest mean rotation error, and that error. Where the images' and the
+   ground truth's clocks differ (the TUM sample: about -12 ms, for every method), this is where the rotation
+   error goes; ``time_offset_s`` then applies a known offset, as evo's ``--t_offset`` and TUM's
+   ``associate.py --offset`` do (coverage is still judged on the estimate's own timestamps).
+8. Trivial reference: the SE(3) ATE of a camera that never moves (RMS distance of the true camera
    centres from their mean, cm). A result whose ATE is not clearly below it
    (``ate_se3 >= trivial_fraction * trivial_ate``) is marked ``trivial``: on a sequence where the camera
    mostly rotates, a useless estimate can pass the 10 cm rule.
@@ -47,11 +52,23 @@ class EvaluateConfig:
     """success_threshold_cm: SE(3) ATE below this (and full coverage) is a success (ETH3D shows larger
     errors as "fail"); match_tolerance_s: how close an estimated pose's timestamp must be to a frame's
     for the frame to count as estimated; trivial_fraction: a result whose SE(3) ATE is at least this
-    fraction of the trivial reference is marked trivial."""
+    fraction of the trivial reference is marked trivial; time_offset_s: added to the estimate's timestamps
+    before it is compared with the ground truth (rule 7); clock_search_s / clock_step_s: the range and step
+    of the clock check (0: no check)."""
 
     success_threshold_cm: float = 10.0
     match_tolerance_s: float = 1e-3
     trivial_fraction: float = 0.5
+    time_offset_s: float = 0.0
+    clock_search_s: float = 0.05
+    clock_step_s: float = 0.001
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.time_offset_s) and abs(self.time_offset_s) < 10.0):
+            raise ValueError(f"evaluate.time_offset_s must be a finite offset under 10 s, got {self.time_offset_s}")
+        if not (0.0 <= self.clock_search_s <= 1.0 and self.clock_step_s > 0):
+            raise ValueError("evaluate.clock_search_s must be in [0, 1] s and evaluate.clock_step_s > 0, got "
+                             f"{self.clock_search_s} and {self.clock_step_s}")
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -127,7 +144,8 @@ def align_estimate(gt_ts: np.ndarray, gt: np.ndarray, estimate: Trajectory,
         gt_ts: [M] timestamps of the frames with ground truth; gt: [M x 4 x 4] their world_from_cam.
         estimate: a non-empty, finite trajectory overlapping ``gt_ts``.
     """
-    est, _ = interpolate_trajectory(estimate, gt_ts, max_gap=None, hold_ends=True)  # valid everywhere
+    # the estimate's pose stamped t + offset is compared with the ground truth at t
+    est, _ = interpolate_trajectory(estimate, gt_ts - conf.time_offset_s, max_gap=None, hold_ends=True)
     gt_pos, est_pos = gt[:, :3, 3], est[:, :3, 3]
     _, align = absolute_trajectory_error(gt_pos, est_pos, with_scale=False)
     aligned = align.apply(est_pos)
@@ -154,6 +172,31 @@ def compare_with_ground_truth(frames: pa.Table, estimate: Trajectory | None,
     return align_estimate(gt_ts, gt, estimate, conf)
 
 
+def clock_check(gt_ts: np.ndarray, gt: np.ndarray, estimate: Trajectory,
+                conf: EvaluateConfig = EvaluateConfig()) -> tuple[float, float] | None:
+    """The offset added to the estimate's timestamps (s, within +-``clock_search_s`` of ``time_offset_s``)
+    that gives the lowest mean rotation error, and that error (radians); None without a search or without
+    ground-truth frames inside the estimate's span at every offset.
+
+    gt_ts: [M] timestamps of the frames with ground truth; gt: [M x 4 x 4]. Only frames whose shifted
+    timestamps stay inside the estimate's span count, the same frames at every offset (held ends would
+    favour offsets that compare more frames with a held pose)."""
+    if conf.clock_search_s <= 0 or len(estimate) < 2:
+        return None
+    steps = int(round(conf.clock_search_s / conf.clock_step_s))
+    offsets = conf.time_offset_s + conf.clock_step_s * np.arange(-steps, steps + 1)
+    span = estimate.timestamps[[0, -1]]
+    inside = (gt_ts - offsets.max() >= span[0]) & (gt_ts - offsets.min() <= span[1])
+    if inside.sum() < 3:
+        return None
+    errors = []
+    for offset in offsets:
+        est, _ = interpolate_trajectory(estimate, gt_ts[inside] - offset, max_gap=None, hold_ends=True)
+        errors.append(float(np.mean(rotation_errors(gt[inside, :3, :3], est[:, :3, :3])[0])))
+    best = int(np.argmin(errors))
+    return float(offsets[best]), errors[best]
+
+
 def _empty_row(sequence: str, method: str, pass_: int | None, source: str) -> dict[str, Any]:
     return {
         "sequence": sequence,
@@ -171,6 +214,8 @@ def _empty_row(sequence: str, method: str, pass_: int | None, source: str) -> di
         "rot_err_median_deg": None,
         "trivial_ate_cm": None,
         "trivial": None,
+        "clock_offset_s": None,
+        "rot_err_mean_at_clock_offset_deg": None,
         "success": False,
         "error": None,
     }
@@ -255,6 +300,15 @@ def evaluate_trajectory(
         trans, rot = relative_pose_errors(gt_all[pair], gt_all[pair + 1], est_all[pair], est_all[pair + 1])
         row["rpe_trans_cm"] = float(np.sqrt(np.mean(trans**2))) * M_TO_CM
         row["rpe_rot_deg"] = float(np.degrees(np.sqrt(np.mean(rot**2))))
+
+    clock = clock_check(gt_ts, gt, estimate, conf)
+    if clock is not None:
+        row["clock_offset_s"], row["rot_err_mean_at_clock_offset_deg"] = clock[0], float(np.degrees(clock[1]))
+        if row["rot_err_mean_at_clock_offset_deg"] < 0.8 * row["rot_err_mean_deg"] and row["rot_err_mean_deg"] > 0.1:
+            logger.info("%s (%s): the mean rotation error is lowest (%.2f deg, not %.2f) with %+.1f ms added to the "
+                        "estimate's timestamps: the images' clock and the ground truth's may differ "
+                        "(evaluate.time_offset_s applies an offset)", sequence, method,
+                        row["rot_err_mean_at_clock_offset_deg"], row["rot_err_mean_deg"], 1000 * clock[0])
 
     row["success"] = bool(
         row["ate_se3_cm"] < conf.success_threshold_cm and row["num_estimated"] == row["num_frames"]

@@ -222,3 +222,38 @@ def test_a_single_held_pose_earns_no_auc(tmp_path: Path, truth: np.ndarray) -> N
     assert single["num_estimated"] == 1 and not single["success"] and single["ate_se3_cm"] is not None
     summary = summarize_evaluations(to_table("evaluations", [single]), thresholds_cm=(1e6,))
     assert summary.auc == {1e6: 0.0}
+
+
+def _smooth_path(t: np.ndarray) -> np.ndarray:
+    """[len(t) x 4 x 4] a hand-held-like smooth path: rolling and panning by up to ~17 deg, a slow drift."""
+    rotvec = np.stack([0.3 * np.sin(np.pi * t), 0.2 * np.sin(0.6 * np.pi * t + 1.0), 0.1 * np.cos(0.8 * np.pi * t)], 1)
+    poses = np.tile(np.eye(4), (len(t), 1, 1))
+    poses[:, :3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    poses[:, :3, 3] = np.stack([0.2 * np.sin(0.3 * t), 0.1 * t, 0.05 * np.cos(0.5 * t)], 1)
+    return poses
+
+
+def test_clock_check_finds_an_offset_between_the_clocks(tmp_path: Path) -> None:
+    t = np.arange(N) / 30.0
+    frames = make_frames(tmp_path, _smooth_path(t), t0=0.0)
+    ts = _ts(frames)
+    # images taken 12 ms before their timestamps: the pose stamped t is the true pose at t - 12 ms
+    est = Trajectory(ts, _smooth_path(ts - 0.012))
+    row = _evaluate(frames, est)
+    assert row["clock_offset_s"] == pytest.approx(-0.012, abs=0.0015)
+    assert row["rot_err_mean_at_clock_offset_deg"] < 0.1 * row["rot_err_mean_deg"]
+    shifted = _evaluate(frames, est, conf=EvaluateConfig(time_offset_s=-0.012))
+    assert shifted["rot_err_mean_deg"] == pytest.approx(row["rot_err_mean_at_clock_offset_deg"], abs=0.02)
+    assert shifted["num_estimated"] == N  # coverage is judged on the estimate's own timestamps
+    assert shifted["clock_offset_s"] == pytest.approx(-0.012, abs=0.0015)  # searched around the applied offset
+
+    exact = _evaluate(frames, Trajectory(ts, _smooth_path(ts)))
+    assert exact["clock_offset_s"] == pytest.approx(0.0, abs=1e-9)
+    off = _evaluate(frames, Trajectory(ts, _smooth_path(ts)), conf=EvaluateConfig(clock_search_s=0.0))
+    assert off["clock_offset_s"] is None and off["rot_err_mean_at_clock_offset_deg"] is None
+
+
+@pytest.mark.parametrize("kwargs", [{"time_offset_s": float("nan")}, {"clock_search_s": -1.0}, {"clock_step_s": 0.0}])
+def test_evaluate_config_refuses_bad_clock_settings(kwargs: dict) -> None:
+    with pytest.raises(ValueError, match="evaluate"):
+        EvaluateConfig(**kwargs)
