@@ -148,7 +148,7 @@ class ColorCamera:
         cfg = self.config
         radiance = frame.radiance
         if project_at is not None and cfg.exposure_time_s > 0:
-            radiance = _motion_blur(frame, radiance, cfg.exposure_time_s, project_at)
+            radiance = _motion_blur(frame, radiance, cfg.exposure_time_s, project_at, cfg.rolling_shutter_s > 0)
         image = radiance * np.float32(self.expose(frame.radiance, rng))
         if cfg.color_read_noise > 0 or cfg.color_shot_noise > 0:
             sigma = np.sqrt(cfg.color_read_noise**2 + cfg.color_shot_noise**2 * np.clip(image, 0.0, None))
@@ -157,21 +157,28 @@ class ColorCamera:
 
 
 def _motion_blur(frame: RenderedFrame, radiance: np.ndarray, exposure_s: float,
-                 project_at: Callable[[np.ndarray, float], np.ndarray]) -> np.ndarray:
+                 project_at: Callable[[np.ndarray, float], np.ndarray], rolling_shutter: bool = False) -> np.ndarray:
     """Average the image along each pixel's motion during the exposure (centred on the frame time).
 
     The colour seen at pixel x at offset tau is approximated by the colour at x - flow_tau(x) at the frame
     time, where flow_tau is the displacement of the surface point seen at x (ignores disocclusions).
+
+    In a rolling-shutter frame each row saw its points at its own time, so they do not project onto their
+    pixels under the frame time's pose: the flow is then measured from where they project at tau = 0 (the
+    motion during the exposure, to first order the same for every row). Measured from the pixel grid, as before
+    generator version 2, it also held the rows' displacement and the blur moved every row back to the frame
+    time: the written image had no rolling shutter left wherever the blur spanned a pixel or more.
     """
     H, W = frame.depth.shape
     valid = (frame.depth > 0).reshape(-1)
     pts = frame.points.reshape(-1, 3)
     u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
     grid = np.stack([u.reshape(-1), v.reshape(-1)], 1)
+    base = project_at(pts, 0.0).astype(np.float32) if rolling_shutter else grid
     ends = []
     for tau in (-exposure_s / 2, exposure_s / 2):
         uv = project_at(pts, tau).astype(np.float32)
-        flow = np.where(valid[:, None], uv - grid, 0.0)
+        flow = np.where(valid[:, None], uv - base, 0.0)
         ends.append(flow)
     span = float(np.max(np.linalg.norm(ends[1] - ends[0], axis=1))) if valid.any() else 0.0
     samples = int(np.clip(np.ceil(span), 1, 15))

@@ -42,7 +42,14 @@ from .sensor import ColorCamera, depth_sensor, depth_to_png_units, disparity_bia
 
 logger = logging.getLogger("syncpose.synth")
 
-SYNTH_VERSION = 1
+SYNTH_VERSION = 2  # 2: a rolling-shutter image keeps its rolling shutter under motion blur (sensor._motion_blur)
+
+
+def record_version(config: SynthConfig) -> int:
+    """The generator version a sequence's record carries: the newest version that changed what ``config``
+    renders (a sequence without motion-blurred rolling-shutter frames renders as in version 1, so a folder
+    rendered then is still current and is not re-rendered)."""
+    return SYNTH_VERSION if config.sensor.rolling_shutter_s > 0 and config.sensor.exposure_time_s > 0 else 1
 MARKER = "synth.json"
 DATASET_LIST = "dataset_list_training.txt"
 DEMO_SEED_FAMILIES: tuple[tuple[str, str, int], ...] = (
@@ -76,7 +83,8 @@ def frame_timestamps(config: SynthConfig) -> np.ndarray:
 
 
 def _record(config: SynthConfig, seed: int) -> dict[str, Any]:
-    return {"generator": "syncpose.synth", "version": SYNTH_VERSION, "seed": int(seed), "config": config_to_dict(config),
+    return {"generator": "syncpose.synth", "version": record_version(config), "seed": int(seed),
+            "config": config_to_dict(config),
             "sensor_truth": sensor_truth(config)}
 
 

@@ -232,3 +232,32 @@ def test_covered_frames_are_dark_without_depth_and_leave_the_exposure_alone(tmp_
         assert abs(ours.mean() - theirs.mean()) < 0.05 * theirs.mean()
     with pytest.raises(ValueError, match="covered_fraction"):
         dataclasses.replace(config.sensor, covered_fraction=(0.6, 0.5))
+
+
+def test_motion_blur_keeps_the_rolling_shutter() -> None:
+    """A rolling-shutter frame's points do not project onto their own pixels under the frame time's pose. The
+    blur must average only the motion during the exposure, as for a global-shutter frame, and leave the rows
+    where they are (before generator version 2 it measured the flow from the pixel grid and moved every row
+    back to the frame time)."""
+    frame = _flat(2.0)
+    H, W = frame.depth.shape
+    rng = np.random.default_rng(0)
+    frame.radiance[:] = rng.uniform(0.1, 0.9, frame.radiance.shape).astype(np.float32)
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    skew = 3.0 * (v / (H - 1) - 0.5)  # where each row's points project at the frame time: 3 px of skew
+    speed = 225.0  # px/s to the right: 4.5 px during a 20 ms exposure
+
+    def rolling(points: np.ndarray, tau: float) -> np.ndarray:
+        return np.stack([(u + skew + speed * tau).ravel(), v.ravel()], 1)
+
+    def global_shutter(points: np.ndarray, tau: float) -> np.ndarray:
+        return np.stack([(u + speed * tau).ravel(), v.ravel()], 1)
+
+    from stages.synth.sensor import _motion_blur
+
+    expected = _motion_blur(frame, frame.radiance, 0.02, global_shutter)
+    assert np.abs(expected - frame.radiance).max() > 0.1  # the motion blurs
+    kept = _motion_blur(frame, frame.radiance, 0.02, rolling, rolling_shutter=True)
+    np.testing.assert_allclose(kept, expected, atol=1e-5)
+    undone = _motion_blur(frame, frame.radiance, 0.02, rolling, rolling_shutter=False)
+    assert np.abs(undone - expected).max() > 0.1  # measured from the grid, the skew is taken for motion

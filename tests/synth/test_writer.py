@@ -63,7 +63,7 @@ def test_layout_and_formats(tmp_path: Path) -> None:
     gt = read_tum_trajectory(seq / "groundtruth.txt")
     assert np.allclose(gt.timestamps, [float(n) for n in names])
     record = json.loads((seq / "synth.json").read_text())
-    assert record["seed"] == 5 and record["version"] == writer.SYNTH_VERSION
+    assert record["seed"] == 5 and record["version"] == writer.record_version(config)
     assert config_from_dict(record["config"]) == config
     assert (tmp_path / DATASET_LIST).read_text() == "seq\n"
     assert not list(tmp_path.glob(".*"))  # no partial folder left behind
