@@ -180,6 +180,7 @@ QUALITY = pa.schema(
         pa.field("calib_colour_from_depth", MATRIX4),  # the estimated rigid offset (depth camera -> colour camera)
         pa.field("calib_depth_scale", pa.float64()),  # world metres per sensor metre
         pa.field("calib_time_offset_s", pa.float64()),  # depth image taken at its timestamp + this
+        pa.field("calib_readout_s", pa.float64()),  # the colour camera's rolling-shutter readout (kept bundle)
         # Keypoint fine-tuning (pass >= 1, rootsift): the sequence's held-aside frame pairs, never trained on,
         # registered with plain RootSIFT and with the adapted descriptors (median inliers / inlier residual).
         pa.field("adapt_holdout_pairs", pa.int32()),
@@ -221,7 +222,7 @@ ADDED_COLUMNS: dict[str, frozenset[str]] = {
     "quality": frozenset({"depth_agreement", "pairs_rejected_by_depth", "poses_from_pass", "depth_residual", "depth_residual_rejected",
                           "pass_choice_signal",
                           "refinement_reason", "calib_offset_m", "calib_offset_deg", "calib_colour_from_depth",
-                          "calib_depth_scale", "calib_time_offset_s",
+                          "calib_depth_scale", "calib_time_offset_s", "calib_readout_s",
                           # keypoint fine-tuning's held-aside check
                           "adapt_holdout_pairs", "adapt_inliers_rootsift", "adapt_inliers_adapted",
                           "adapt_residual_rootsift_m", "adapt_residual_adapted_m"}),

@@ -353,9 +353,10 @@ class RefineStep(EstimatorStep):
 
 def calibration_columns(outcome: RefineOutcome) -> dict[str, Any]:
     """The quality manifest's self-calibration block: the joint refinement's estimate (null when it did not
-    run) and why the kept refinement won."""
+    run), the rolling-shutter readout of the kept bundle adjustment (null when none was kept) and why the kept
+    refinement won."""
     calib = outcome.calibration
-    columns: dict[str, Any] = {"refinement_reason": outcome.reason}
+    columns: dict[str, Any] = {"refinement_reason": outcome.reason, "calib_readout_s": outcome.readout_s}
     if calib is None:
         return columns
     columns.update(calib_offset_m=calib.offset_m(), calib_offset_deg=calib.offset_deg(),

@@ -65,6 +65,7 @@ from scipy.spatial.transform import Rotation
 
 from .config import LOSSES, SOLVERS, BundleConfig  # defined there so that reading them imports no scipy; re-exported
 from .pose_factors import PoseFactors, adjoint, left_errors, whitening
+from .rolling_shutter import RollingShutter, motion_during_readout, row_phase, shutter_points
 from .schur import PointSchur, sum_blocks
 from .tracks import Tracks
 
@@ -89,6 +90,7 @@ class BundleResult:
     seconds: float
     num_windows: int = 0
     iterations: int = 0  # summed over windows
+    readout_s: float | None = None  # the rolling shutter's readout estimate (None: no rolling shutter modelled)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -165,7 +167,7 @@ class _WindowProblem:
     """
 
     def __init__(self, cam_from_world, free, obs_frame, obs_point, uv, z, obs_k, points, config: BundleConfig,
-                 factors: PoseFactors | None = None):
+                 factors: PoseFactors | None = None, shutter: RollingShutter | None = None):
         self.R0 = cam_from_world[:, :3, :3]
         self.t0 = cam_from_world[:, :3, 3]
         self.free = free
@@ -184,6 +186,12 @@ class _WindowProblem:
         self.weight = frame_weights(obs_frame, len(free), config.pixel_sigma, config.frame_sigma_px)
         self._cache_x: np.ndarray | None = None
         self._structure: tuple | None = None
+        # a rolling shutter (window-local frames): each observation seen at its row's time
+        self.shutter = shutter
+        self.readout = 0.0 if shutter is None else float(shutter.readout_s)
+        if shutter is not None:
+            self.obs_velocity = shutter.velocity[obs_frame]
+            self.obs_phase = row_phase(uv[:, 1], shutter.row_span[obs_frame])
         # relative-pose factors (frames local to the window); their Jacobians are constant (first order)
         self.factors = factors if factors is not None and len(factors) else None
         if self.factors is not None:
@@ -211,29 +219,60 @@ class _WindowProblem:
         f = self.obs_frame
         y = np.einsum("oij,oj->oi", self.R0[f], X) + self.t0[f]
         p = np.einsum("oij,oj->oi", dR[f], y) + dv[f]
-        pz = np.maximum(p[:, 2], DEPTH_CLAMP_M)
+        d_shutter = None
+        q = p  # the point where the pixel saw it (its row's time with a rolling shutter); the depth is at p
+        if self.shutter is not None:
+            q, d_shutter = shutter_points(p, self.obs_velocity, self.obs_phase, self.readout)
+        qz = np.maximum(q[:, 2], DEPTH_CLAMP_M)
         fx, fy, cx, cy = self.k.T
-        pred = np.stack([fx * p[:, 0] / pz + cx, fy * p[:, 1] / pz + cy, p[:, 2]], 1)
+        pred = np.stack([fx * q[:, 0] / qz + cx, fy * q[:, 1] / qz + cy, p[:, 2]], 1)
         meas = np.concatenate([self.uv, self.z[:, None]], 1)
         self._res = (pred - meas) * self.inv_sigma
-        self._cache = (dR, dv, omega, p, pz)
+        self._cache = (dR, dv, omega, p, q, qz, d_shutter)
         self._cache_x = x.copy()
         return self._res
+
+    def set_readout(self, readout: float) -> None:
+        self.readout = float(readout)
+        self._cache_x = None
+
+    def update_velocity(self, x: np.ndarray) -> None:
+        """Re-estimate the frames' body velocities from the poses at x (needs the shutter's timestamps)."""
+        from .joint import body_velocity  # joint imports this module
+
+        self.obs_velocity = body_velocity(_invert(self.poses(x)), self.shutter.timestamps)[self.obs_frame]
+        self._cache_x = None
+
+    def _pixel_jacobian(self, q: np.ndarray, qz: np.ndarray) -> np.ndarray:
+        """[O x 2 x 3] d(normalised pixel residual) / d(point q in the camera at the row's time)."""
+        fx, fy = self.k[:, 0], self.k[:, 1]
+        A = np.zeros((len(q), 2, 3))
+        A[:, 0, 0] = fx / qz
+        A[:, 0, 2] = -fx * q[:, 0] / qz**2
+        A[:, 1, 1] = fy / qz
+        A[:, 1, 2] = -fy * q[:, 1] / qz**2
+        return A * self.inv_sigma[:, :2, None]
+
+    def readout_jacobian(self, x: np.ndarray) -> np.ndarray:
+        """[O x 3] d(normalised residual) / d(readout time) at x (the depth row does not depend on it)."""
+        self.evaluate(x)
+        _, _, _, p, q, qz, _ = self._cache
+        out = np.zeros((len(p), 3))
+        out[:, :2] = np.einsum("oij,oj->oi", self._pixel_jacobian(q, qz),
+                               motion_during_readout(p, self.obs_velocity, self.obs_phase))
+        return out
 
     def blocks(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(residuals [O x 3], d res / d pose increment [O x 3 x 6] (0 for fixed frames),
         d res / d point [O x 3 x 3]) at x."""
         res = self.evaluate(x)
-        dR, dv, omega, p, pz = self._cache
+        dR, dv, omega, p, q, qz, d_shutter = self._cache
         f = self.obs_frame
-        fx, fy = self.k[:, 0], self.k[:, 1]
-        A = np.zeros((len(f), 3, 3))  # d(normalised residual) / d(camera point)
-        A[:, 0, 0] = fx / pz
-        A[:, 0, 2] = -fx * p[:, 0] / pz**2
-        A[:, 1, 1] = fy / pz
-        A[:, 1, 2] = -fy * p[:, 1] / pz**2
-        A[:, 2, 2] = 1.0
-        A *= self.inv_sigma[:, :, None]
+        A = np.zeros((len(f), 3, 3))  # d(normalised residual) / d(camera point p)
+        A[:, :2] = self._pixel_jacobian(q, qz)
+        if d_shutter is not None:
+            A[:, :2] = A[:, :2] @ d_shutter
+        A[:, 2, 2] = self.inv_sigma[:, 2]
         d_omega = -_skew(p - dv[f]) @ _so3_left_jacobian(omega)[f]  # p - v = exp(omega) y
         J_pose = np.concatenate([A @ d_omega, A], 2)
         J_pose[~self.obs_free] = 0.0
@@ -299,34 +338,53 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig) -> tuple
 
     Each iteration: IRLS weights rho'(|r_block|^2) per residual block, normal equations from the
     per-observation Jacobian blocks, damping lambda * diag(H) (Marquardt), points eliminated with the
-    Schur complement (their 3 x 3 blocks are independent), a dense solve for the F free poses.
+    Schur complement (their 3 x 3 blocks are independent), a dense solve for the F free poses (and, with a
+    rolling shutter to estimate, its readout time as one more unknown seen by every observation).
     """
     nf, T = problem.num_free, problem.num_points
     f_idx = problem.free_index[problem.obs_frame]
-    fo = problem.obs_free
     pt = problem.obs_point
+    readout = problem.shutter is not None and problem.shutter.estimate
     x = problem.x0.copy()
     cost = problem.cost(x, config)
     lam, nu = 1e-4, 2.0
     if cost <= 1e-300:  # exact fit (noise-free inputs): nothing to improve
         return x, 0, "zero cost"
-    schur = PointSchur((6 * f_idx[fo])[:, None] + np.arange(6), pt[fo], T, 6 * nf)
+    if readout:
+        # every observation sees the readout (row 6F); a held frame's zero pose block points at a free frame's rows
+        fo = np.ones(len(pt), dtype=bool)
+        first_free = int(np.flatnonzero(problem.free)[0])
+        pose_rows = 6 * np.where(problem.obs_free, f_idx, problem.free_index[first_free])
+        rows = np.concatenate([pose_rows[:, None] + np.arange(6), np.full((len(pt), 1), 6 * nf)], 1)
+        size = 6 * nf + 1
+    else:
+        fo = problem.obs_free
+        rows, size = (6 * f_idx[fo])[:, None] + np.arange(6), 6 * nf
+    schur = PointSchur(rows, pt[fo], T, size)
     reason = "max_iterations"
     for it in range(1, config.max_iterations + 1):
         res, J_pose, J_point = problem.blocks(x)
+        if readout:
+            J_pose = np.concatenate([J_pose, problem.readout_jacobian(x)[:, :, None]], 2)  # [O x 3 x 7]
         _, w2 = _rho(_block_norms(res), config.loss, config.loss_scale)
         w2 = w2 * problem.weight[:, None]
         w = np.stack([w2[:, 0], w2[:, 0], w2[:, 1]], 1)[:, :, None]  # [O x 3 x 1] row weights
         WJp, WJl = w * J_pose, w * J_point
         WJp_T = np.swapaxes(WJp[fo], 1, 2)  # batched matrix products: several times faster than einsum here
-        Hpp_o = WJp_T @ J_pose[fo]  # [O' x 6 x 6]
-        Hpl_o = WJp_T @ J_point[fo]  # [O' x 6 x 3]
+        Hpp_o = WJp_T @ J_pose[fo]  # [O' x k x k]
+        Hpl_o = WJp_T @ J_point[fo]  # [O' x k x 3]
         Hll = sum_blocks(np.swapaxes(J_point, 1, 2) @ WJl, pt, T)  # [T x 3 x 3]
-        gp = sum_blocks((WJp_T @ res[fo][:, :, None])[:, :, 0], f_idx[fo], nf).ravel()  # [6F]
+        g_o = (WJp_T @ res[fo][:, :, None])[:, :, 0]  # [O' x k]
         gl = sum_blocks((np.swapaxes(WJl, 1, 2) @ res[:, :, None])[:, :, 0], pt, T)  # [T x 3]
-        Hpp = scipy.linalg.block_diag(*sum_blocks(Hpp_o, f_idx[fo], nf)) if nf else np.zeros((0, 0))
+        of = problem.obs_free[fo]
+        gp = sum_blocks(g_o[of, :6], f_idx[fo][of], nf).ravel()  # [6F]
+        Hpp = scipy.linalg.block_diag(*sum_blocks(Hpp_o[of, :6, :6], f_idx[fo][of], nf)) if nf else np.zeros((0, 0))
         if problem.factors is not None:
             _add_factor_terms(problem, x, config, Hpp, gp)
+        if readout:  # the border of the readout: its coupling with each free pose, and with itself
+            border = sum_blocks(Hpp_o[of, :6, 6], f_idx[fo][of], nf).ravel()
+            Hpp = np.block([[Hpp, border[:, None]], [border[None, :], np.array([[Hpp_o[:, 6, 6].sum()]])]])
+            gp = np.concatenate([gp, [g_o[:, 6].sum()]])
         diag_p = np.maximum(np.diag(Hpp), 1e-9)
         diag_l = np.maximum(np.einsum("tii->ti", Hll), 1e-9)
         while True:
@@ -337,27 +395,36 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig) -> tuple
             S = Hpp + np.diag(lam * diag_p) - reduction
             rhs = -gp + reduced_g
             try:  # cho_factor: scipy 1.17's solve(assume_a="pos") is ~30x slower at this size
-                dp = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), rhs) if nf else np.zeros(0)
+                dp = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), rhs) if size else np.zeros(0)
             except (np.linalg.LinAlgError, ValueError):
                 dp = np.linalg.lstsq(S, rhs, rcond=None)[0]
             dl = -np.einsum("tij,tj->ti", Hll_inv, gl + schur.transpose_times(Hpl_o, dp))
-            step = np.concatenate([dp, dl.ravel()])
+            step = np.concatenate([dp[:6 * nf], dl.ravel()])
             x_new = x + step
+            old_readout = problem.readout
+            if readout:
+                problem.set_readout(float(np.clip(old_readout + dp[6 * nf], 0.0, problem.shutter.max_readout_s)))
             new_cost = problem.cost(x_new, config)
             g = np.concatenate([gp, gl.ravel()])
+            full_step = np.concatenate([dp, dl.ravel()])
             damping = np.concatenate([lam * diag_p, (lam * diag_l).ravel()])
-            predicted = 0.5 * float(step @ (damping * step - g))
+            predicted = 0.5 * float(full_step @ (damping * full_step - g))
             if new_cost < cost:
                 rho_gain = (cost - new_cost) / max(predicted, 1e-300)
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho_gain - 1.0) ** 3)
                 nu = 2.0
                 break
+            if readout:
+                problem.set_readout(old_readout)
             lam *= nu
             nu *= 2.0
             if lam > 1e12:
                 return x, it, "no decrease (damping exhausted)"
         decrease = cost - new_cost
         x, cost = x_new, new_cost
+        if problem.shutter is not None and problem.shutter.timestamps is not None:
+            problem.update_velocity(x)
+            cost = problem.cost(x, config)
         if decrease < config.function_tolerance * cost:
             reason = "function_tolerance"
             break
@@ -431,6 +498,7 @@ def bundle_adjust(
     fixed: np.ndarray | None = None,
     config: BundleConfig = BundleConfig(),
     pose_factors: PoseFactors | None = None,
+    shutter: RollingShutter | None = None,
 ) -> BundleResult:
     """Refine camera poses by windowed bundle adjustment with a depth prior (module docstring).
 
@@ -446,6 +514,8 @@ def bundle_adjust(
         config: see :class:`BundleConfig`.
         pose_factors: relative-pose measurements between frames (e.g. dense RGB-D odometry), optimised with
             the tracks (:mod:`stages.refine.pose_factors`); a window uses those with both frames inside it.
+        shutter: a rolling-shutter colour camera (:mod:`stages.refine.rolling_shutter`), N frames; its readout
+            is estimated window by window (each starting from the previous estimate) when it asks for that.
 
     Returns:
         BundleResult; frames that no window could constrain keep their initial pose.
@@ -474,6 +544,9 @@ def bundle_adjust(
             raise ValueError(f"relative-pose factors reference frames outside 0..{n - 1}")
     if config.frame_sigma_px > 0 and config.solver != "lm":
         raise ValueError(f"frame_sigma_px needs the 'lm' solver, got {config.solver!r}")
+    if shutter is not None and (config.solver != "lm" or len(shutter.velocity) != n):
+        raise ValueError(f"a rolling shutter needs the 'lm' solver and one velocity per frame ({n}), got "
+                         f"{config.solver!r} and {len(shutter.velocity)}")
 
     frame_all = tracks.frame.astype(np.int64)
     uv_all = np.asarray(pixels(tracks.frame, tracks.keypoint), dtype=np.float64)
@@ -514,12 +587,14 @@ def bundle_adjust(
             window_factors.b -= s
         window = _solve_window(
             s, e, held, frame_s[lo:hi], track_s[lo:hi], uv_s[lo:hi], z_s[lo:hi], cam_from_world, intrinsics, config,
-            window_factors,
+            window_factors, None if shutter is None else shutter.window(s, e),
         )
         done[s:e] = True
         if window is None:
             continue
-        new_poses, free, obs_used, track_ids, cost0, cost1, iterations = window
+        new_poses, free, obs_used, track_ids, cost0, cost1, iterations, readout = window
+        if shutter is not None:
+            shutter = shutter.with_readout(readout)
         cam_from_world[s:e] = new_poses
         optimised[s:e] |= free
         used_obs[lo:hi] |= obs_used
@@ -540,19 +615,21 @@ def bundle_adjust(
         seconds=time.perf_counter() - start_time,
         num_windows=num_windows,
         iterations=total_iterations,
+        readout_s=None if shutter is None else float(shutter.readout_s),
     )
     logger.info(
-        "bundle_adjust: %d frames, %d windows, %d observations, %d tracks, cost %.4g -> %.4g in %.2f s",
+        "bundle_adjust: %d frames, %d windows, %d observations, %d tracks, cost %.4g -> %.4g in %.2f s%s",
         n, num_windows, result.num_observations, result.num_tracks, initial_cost, final_cost, result.seconds,
+        "" if shutter is None else f"; rolling-shutter readout {1000 * shutter.readout_s:.1f} ms",
     )  # fmt: skip
     return result
 
 
 def _solve_window(s, e, held, frame, track, uv, z, cam_from_world, intrinsics, config: BundleConfig,
-                  factors: PoseFactors | None = None):
+                  factors: PoseFactors | None = None, shutter: RollingShutter | None = None):
     """Optimise frames [s, e) (``held`` [e-s] bool frames fixed) on the observations given (all inside
     the window). Returns (cam_from_world [e-s x 4 x 4], free [e-s] bool, used [O] bool, track ids used, initial cost,
-    final cost, iterations), or None when nothing in the window can be optimised."""
+    final cost, iterations, readout), or None when nothing in the window can be optimised."""
     local = frame - s
     k = intrinsics[frame]
     poses = cam_from_world[s:e]
@@ -579,7 +656,8 @@ def _solve_window(s, e, held, frame, track, uv, z, cam_from_world, intrinsics, c
         return None
     if factors is not None:
         factors = factors.subset(free[factors.a] | free[factors.b])
-    problem = _WindowProblem(poses, free, local[keep], point_of, uv[keep], z[keep], k[keep], points, config, factors)
+    problem = _WindowProblem(poses, free, local[keep], point_of, uv[keep], z[keep], k[keep], points, config, factors,
+                             shutter)
     cost0 = problem.cost(problem.x0, config)
     if config.solver == "lm":
         x, iterations, reason = _levenberg_marquardt(problem, config)
@@ -601,7 +679,7 @@ def _solve_window(s, e, held, frame, track, uv, z, cam_from_world, intrinsics, c
         "window [%d, %d): %d free frames, %d obs, %d tracks, cost %.4g -> %.4g (%d iterations, %s)",
         s, e, int(free.sum()), int(keep.sum()), len(ids), cost0, cost1, iterations, reason,
     )  # fmt: skip
-    return problem.poses(x), free, keep, ids, cost0, cost1, iterations
+    return problem.poses(x), free, keep, ids, cost0, cost1, iterations, problem.readout
 
 
 def _initial_points(point_of, num_points, uv, z, k, world_from_cam):

@@ -192,9 +192,18 @@ class RefineConfig:
     joint_pixel_tolerance: float = 0.05
     joint_min_gain: float = 0.05  # fast_motion: a 3% drop came with +18% ATE; TUM: 19% with -5% (docs/refinement.md)
     joint_min_t: float = 2.0
+    # The colour camera's rolling shutter in the keypoint residuals (stages.refine.rolling_shutter): its readout
+    # time is estimated by the bundle adjustment, within +-max_readout_s, and held in the joint refinement.
+    rolling_shutter: bool = True
+    max_readout_s: float = 0.05
+    # ... and modelled only where that readout moves the top and bottom rows by at least this much at the
+    # frames' median angular speed (pixels); below it the plain bundle adjustment is kept, as before
+    min_readout_shift_px: float = 0.25
 
     def __post_init__(self) -> None:
         if self.method not in ("bundle", "none"):
             raise ValueError(f"refine method must be 'bundle' or 'none', got {self.method!r}")
         if self.check not in ("pixels", "depth", "both"):
             raise ValueError(f"refine check must be 'pixels', 'depth' or 'both', got {self.check!r}")
+        if not 0.0 < self.max_readout_s <= 0.2:
+            raise ValueError(f"refine max_readout_s must be in (0, 0.2] s, got {self.max_readout_s}")

@@ -15,6 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .bundle import lift
+from .rolling_shutter import RollingShutter, observation_cameras
 from .tracks import Tracks
 
 
@@ -52,6 +53,7 @@ def holdout_error(
     pixels: Callable[[np.ndarray, np.ndarray], np.ndarray],
     depths: Callable[[np.ndarray, np.ndarray], np.ndarray],
     max_offset: int = 8,
+    shutter: RollingShutter | None = None,
 ) -> float:
     """Median reprojection error (px) of depth-lifted held-aside observations into other frames of their track.
 
@@ -61,6 +63,7 @@ def holdout_error(
         pixels, depths: as for :func:`~stages.refine.bundle.bundle_adjust` (depth 0 = none).
         max_offset: pair each observation with the next ``max_offset`` observations of its track (in
             frame order), in both directions, so long tracks cost O(length), not O(length^2).
+        shutter: a rolling shutter (velocities of these poses, readout): each pixel seen from its row's camera.
 
     Returns:
         The median over ordered pairs (a, b) where a has depth; a point behind camera b counts as an
@@ -87,9 +90,12 @@ def holdout_error(
         return float("nan")
 
     cam_a = lift(uv[a], z[a], intrinsics[frame[a]])
-    pa = world_from_cam[frame[a]]
+    if shutter is None:
+        pa, pb = world_from_cam[frame[a]], world_from_cam[frame[b]]
+    else:
+        cams = np.linalg.inv(observation_cameras(np.linalg.inv(world_from_cam), frame, uv[:, 1], shutter))
+        pa, pb = cams[a], cams[b]
     world = np.einsum("oij,oj->oi", pa[:, :3, :3], cam_a) + pa[:, :3, 3]
-    pb = world_from_cam[frame[b]]
     # cam_from_world of b applied to world points: R^T (X - t).
     cam_b = np.einsum("oji,oj->oi", pb[:, :3, :3], world - pb[:, :3, 3])
     k = intrinsics[frame[b]]
@@ -106,13 +112,15 @@ def holdout_triangulation_error(
     held: Tracks,
     pixels: Callable[[np.ndarray, np.ndarray], np.ndarray],
     max_length: int = 12,
+    shutter: RollingShutter | None = None,
 ) -> float:
     """Median reprojection error (px) of held-aside tracks triangulated from their pixels alone.
 
     Each held track (its first ``max_length`` observations) is triangulated by linear least squares
     (DLT) from the poses being scored, then reprojected into its frames. No depth enters, so the check
     does not share the depth sensor's bias with the registration it judges; it cannot see scale.
-    NaN when no track has two observations. Tracks are batched by length (one SVD call per length).
+    NaN when no track has two observations. Tracks are batched by length (one SVD call per length). With a
+    rolling ``shutter`` each pixel is seen from its row's camera.
     """
     world_from_cam = np.asarray(world_from_cam, dtype=np.float64)
     intrinsics = np.asarray(intrinsics, dtype=np.float64)
@@ -125,14 +133,17 @@ def holdout_triangulation_error(
     k = np.zeros((len(intrinsics), 3, 3))
     k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2], k[:, 2, 2] = (intrinsics[:, 0], intrinsics[:, 1], intrinsics[:, 2],
                                                                   intrinsics[:, 3], 1.0)
-    projection = k @ cam_from_world[:, :3, :]  # [N x 3 x 4]
+    if shutter is None:
+        projection = (k @ cam_from_world[:, :3, :])[frame]  # [O x 3 x 4]
+    else:
+        projection = k[frame] @ observation_cameras(cam_from_world, frame, uv[:, 1], shutter)[:, :3, :]
     errors = []
     for length in np.unique(np.minimum(lengths, max_length)):
         if length < 2:
             continue
         chosen = starts[np.minimum(lengths, max_length) == length]
         idx = chosen[:, None] + np.arange(length)[None, :]  # [T x L]
-        p = projection[frame[idx]]  # [T x L x 3 x 4]
+        p = projection[idx]  # [T x L x 3 x 4]
         x = uv[idx]  # [T x L x 2]
         rows = np.concatenate([x[..., 0:1] * p[..., 2, :] - p[..., 0, :], x[..., 1:2] * p[..., 2, :] - p[..., 1, :]], axis=1)
         _, _, vt = np.linalg.svd(rows)

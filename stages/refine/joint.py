@@ -75,6 +75,7 @@ from .bundle import (
     _track_filter,
 )
 from .config import BundleConfig, JointConfig  # BundleConfig: re-exported, as before
+from .rolling_shutter import RollingShutter, row_phase, shutter_points
 from .schur import PointSchur, sum_blocks
 from .tracks import Tracks
 
@@ -266,7 +267,8 @@ class _Window:
     """The joint problem of one window; see the module docstring. All frame indices are local (0..F-1)."""
 
     def __init__(self, cam_from_world, free, obs, points, edges, dense, velocity, depth_dt, calibration,
-                 calib_prior, config: JointConfig, timestamps: np.ndarray | None = None):
+                 calib_prior, config: JointConfig, timestamps: np.ndarray | None = None,
+                 shutter: RollingShutter | None = None):
         self.C = cam_from_world.copy()  # [F x 4 x 4] current poses (increments folded in)
         self.free = free
         self.F = len(free)
@@ -284,6 +286,10 @@ class _Window:
         self._set_depth(self.z_store)
         self.cos_normal = np.cos(np.radians(config.max_normal_angle_deg))
         self.active = config.prior_sigmas() > 1e-8  # calibration parameters estimated (the others held)
+        self.shutter = shutter  # a rolling shutter with its readout held: pixels seen at their rows' times
+        if shutter is not None:
+            self.obs_velocity = shutter.velocity[self.obs_frame]
+            self.obs_phase = row_phase(self.uv[:, 1], shutter.row_span[self.obs_frame])
         self._prepare_dense()
 
     # --- the calibration's per-frame transforms ---------------------------------------------------
@@ -338,21 +344,26 @@ class _Window:
         f = self.obs_frame
         R, t = C[f, :3, :3], C[f, :3, 3]
         p = np.einsum("oij,oj->oi", R, X[self.obs_point]) + t
-        pz = np.maximum(p[:, 2], 1e-3)
+        q, d_shutter = p, None  # where the pixel saw the point (at its row's time with a rolling shutter)
+        if self.shutter is not None:
+            q, d_shutter = shutter_points(p, self.obs_velocity, self.obs_phase, self.shutter.readout_s)
+        qz = np.maximum(q[:, 2], 1e-3)
         fx, fy, cx, cy = self.k.T
         Rd, td = self.cam_from_depth(calib)
         g = Rd[f][:, :, 2]  # third row of (M D)^-1's rotation = third column of M D's
         zd = np.einsum("oi,oi->o", g, p - td[f])
-        res = np.stack([(fx * p[:, 0] / pz + cx - self.uv[:, 0]) / b.pixel_sigma,
-                        (fy * p[:, 1] / pz + cy - self.uv[:, 1]) / b.pixel_sigma,
+        res = np.stack([(fx * q[:, 0] / qz + cx - self.uv[:, 0]) / b.pixel_sigma,
+                        (fy * q[:, 1] / qz + cy - self.uv[:, 1]) / b.pixel_sigma,
                         np.where(self.has_depth, (zd - calib.depth_scale * self.z) / self.sigma_z, 0.0)], 1)
         if not with_jacobian:
             return res
         A = np.zeros((len(f), 3, 3))  # d res / d camera point
-        A[:, 0, 0] = fx / pz / b.pixel_sigma
-        A[:, 0, 2] = -fx * p[:, 0] / pz**2 / b.pixel_sigma
-        A[:, 1, 1] = fy / pz / b.pixel_sigma
-        A[:, 1, 2] = -fy * p[:, 1] / pz**2 / b.pixel_sigma
+        A[:, 0, 0] = fx / qz / b.pixel_sigma
+        A[:, 0, 2] = -fx * q[:, 0] / qz**2 / b.pixel_sigma
+        A[:, 1, 1] = fy / qz / b.pixel_sigma
+        A[:, 1, 2] = -fy * q[:, 1] / qz**2 / b.pixel_sigma
+        if d_shutter is not None:
+            A[:, :2] = A[:, :2] @ d_shutter
         A[:, 2, :] = np.where(self.has_depth, 1.0 / self.sigma_z, 0.0)[:, None] * g
         J_pose = np.concatenate([A @ -_skew(p), A], 2)
         J_pose[~self.free[f]] = 0.0
@@ -661,6 +672,7 @@ def joint_adjust(
     depth_timestamps: np.ndarray | None = None,
     fixed: np.ndarray | None = None,
     config: JointConfig = JointConfig(),
+    shutter: RollingShutter | None = None,
 ) -> JointResult:
     """Refine poses and estimate the calibration jointly from tracks and depth maps (module docstring).
 
@@ -672,6 +684,7 @@ def joint_adjust(
         edges: [E x 2] frame pairs (accepted graph edges) whose depth maps are aligned, both directions.
         timestamps: [N] colour timestamps (s); depth_timestamps: [N] (None = the same).
         fixed: frames held (mask or indices; None = frame 0), as for bundle_adjust.
+        shutter: the colour camera's rolling shutter (its readout held), as for bundle_adjust.
 
     Returns:
         JointResult; frames no window constrains keep their initial pose.
@@ -747,7 +760,8 @@ def joint_adjust(
             continue
         obs = (obs_local, obs_point, uv[keep][front], z[keep][front], intrinsics[frame[keep]][front])
         problem = _Window(cam_from_world[s:e], free, obs, points, window_edges, [cache[f] for f in range(s, e)],
-                          velocity[s:e], depth_dt[s:e], calibration, prior, config, timestamps[s:e])
+                          velocity[s:e], depth_dt[s:e], calibration, prior, config, timestamps[s:e],
+                          None if shutter is None else shutter.window(s, e))
         cost0, cost1, its, dense_count = problem.solve()
         cam_from_world[s:e] = problem.C
         optimised[s:e] |= free

@@ -28,8 +28,9 @@ from .config import RefineConfig  # defined there (no scipy); re-exported
 from .consistency import pair_residuals
 from .factor_timing import estimate_time_offset, time_aligned
 from .holdout import holdout_error, holdout_triangulation_error, split_holdout
-from .joint import Calibration, JointConfig, dense_frame, depth_trajectory, joint_adjust, undistort_depth
+from .joint import Calibration, JointConfig, body_velocity, dense_frame, depth_trajectory, joint_adjust, undistort_depth
 from .odometry import dense_odometry
+from .rolling_shutter import RollingShutter
 from .shared_error import shared_keypoint_error
 from .tracks import build_tracks
 
@@ -46,6 +47,7 @@ class RefineOutcome:
     reason: str | None = None  # why the kept candidate won (or why the dense joint one did not)
     calibration: Calibration | None = None  # the joint refinement's estimate (also when not kept)
     joint_world_from_cam: np.ndarray | None = None  # [N x 4 x 4] the joint candidate (also when not kept)
+    readout_s: float | None = None  # the rolling shutter's readout estimated by the bundle adjustment
 
 
 def largest_step_change(before: np.ndarray, after: np.ndarray, registered: np.ndarray, config: RefineConfig
@@ -88,14 +90,21 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
     def depths(frame: np.ndarray, keypoint: np.ndarray) -> np.ndarray:
         return np.asarray(store.points[store.offsets[frame] + keypoint, 2], dtype=np.float64)
 
-    def score(poses: np.ndarray) -> np.ndarray:
-        """[pixel-only error, depth-lifted error] on the held-aside tracks (px); the unused one is NaN."""
+    def score(poses: np.ndarray, readout_s: float | None = None) -> np.ndarray:
+        """[pixel-only error, depth-lifted error] on the held-aside tracks (px); the unused one is NaN. With a
+        readout, each pixel is seen from its row's camera (the poses' own velocities)."""
+        seen = None
+        if readout_s is not None and shutter is not None:
+            seen = dataclasses.replace(shutter, velocity=body_velocity(poses, timestamps), readout_s=readout_s)
         return np.array([
-            holdout_triangulation_error(poses, intrinsics, held, pixels) if config.check != "depth" else np.nan,
-            holdout_error(poses, intrinsics, held, pixels, depths) if config.check != "pixels" else np.nan])
+            holdout_triangulation_error(poses, intrinsics, held, pixels, shutter=seen) if config.check != "depth"
+            else np.nan,
+            holdout_error(poses, intrinsics, held, pixels, depths, shutter=seen) if config.check != "pixels"
+            else np.nan])
 
     fixed = ~registered
     fixed[int(np.flatnonzero(registered)[0])] = True  # the first registered frame holds the gauge
+    shutter = rolling_shutter(world_from_cam, timestamps, intrinsics, frames, config)
     factors, tau = None, 0.0
     if frames is not None and config.odometry_enabled:
         factors = dense_odometry(frames, world_from_cam, registered, config.odometry)
@@ -104,23 +113,55 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
         if config.odometry.time_align:
             factors = time_aligned(factors, world_from_cam, timestamps, depth_ts, tau)
     sparse = _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score, fixed,
-                               config, factors)
+                               config, factors, shutter)
     if factors is not None and len(factors) and config.shared_error_ratio > 0:
+        modelled = shutter if sparse.readout_s is not None else None  # the shutter where the bundle modelled it
         sparse = _shared_error_candidate(sparse, world_from_cam, timestamps, depth_ts, intrinsics, registered, train,
-                                         pixels, depths, fixed, frames, factors, tau, config)
+                                         pixels, depths, fixed, frames, factors, tau, config, modelled)
     if frames is None or not config.joint_enabled:
         return sparse
+    held_shutter = None
+    if shutter is not None and sparse.readout_s is not None:
+        held_shutter = dataclasses.replace(shutter, velocity=body_velocity(sparse.world_from_cam, timestamps),
+                                           readout_s=sparse.readout_s, estimate=False)
     return _joint_candidate(sparse, world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score,
-                            fixed, pair_frames, frames, config)
+                            fixed, pair_frames, frames, config, held_shutter)
+
+
+def rolling_shutter(world_from_cam: np.ndarray, timestamps: np.ndarray, intrinsics: np.ndarray,
+                    frames: list[dict[str, Any]] | None, config: RefineConfig) -> RollingShutter | None:
+    """The colour camera's rolling shutter for the bundle adjustment (None when ``config`` turns it off): the
+    frames' body velocities from the synchronized poses [N x 4 x 4] at ``timestamps`` [N], and their image
+    heights (from ``frames``, else 2 cy + 1 from ``intrinsics`` [N x 4])."""
+    if not config.rolling_shutter or len(world_from_cam) < 2:
+        return None
+    if frames is not None and all(r.get("height") for r in frames):
+        span = np.array([float(r["height"]) - 1.0 for r in frames])
+    else:
+        span = 2.0 * np.asarray(intrinsics, dtype=np.float64)[:, 3]
+    velocity = body_velocity(np.asarray(world_from_cam, dtype=np.float64), np.asarray(timestamps, dtype=np.float64))
+    velocity = np.where(np.isfinite(velocity), velocity, 0.0)
+    return RollingShutter(velocity, np.maximum(span, 1.0), 0.0, True, config.max_readout_s,
+                          np.asarray(timestamps, dtype=np.float64))
 
 
 def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score, fixed,
-                      config: RefineConfig, factors=None) -> RefineOutcome:  # noqa: ANN001
+                      config: RefineConfig, factors=None, shutter=None) -> RefineOutcome:  # noqa: ANN001
     """The sparse bundle adjustment (with the odometry ``factors`` when given), kept over the synchronized poses
     unless a held-aside error rises by more than ``-min_gain``."""
     before = score(world_from_cam)
     result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=config.bundle,
-                           pose_factors=factors)
+                           pose_factors=factors, shutter=shutter)
+    if result.readout_s is not None:
+        shift = shutter.with_readout(result.readout_s).shift_px(float(np.median(intrinsics[:, 0])))
+        if shift < config.min_readout_shift_px:  # too small to matter: the plain bundle adjustment, as before
+            log.info("rolling shutter: readout %.1f ms moves the rows by %.2f px at the median angular speed; "
+                     "not modelled", 1000 * result.readout_s, shift)
+            result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed,
+                                   config=config.bundle, pose_factors=factors)
+        else:
+            log.info("rolling shutter: readout %.1f ms (rows moved by %.2f px at the median angular speed)",
+                     1000 * result.readout_s, shift)
     refined = result.world_from_cam
     if not np.isfinite(refined[registered]).all():
         log.warning("bundle adjustment produced non-finite poses; kept the synchronized ones")
@@ -130,7 +171,7 @@ def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train,
     if jump is not None:
         log.warning("bundle adjustment moved %s; kept the synchronized poses", jump)
         return RefineOutcome(world_from_cam, "none", None, None, None, f"bundle adjustment moved {jump}")
-    after = score(refined)
+    after = score(refined, result.readout_s)  # each trajectory scored with its own model of the camera
     used = ~np.isnan(before) | ~np.isnan(after)
     keep = bool(used.any()) and bool(np.all(after[used] < before[used] * (1.0 - config.min_gain)))
     first = int(np.flatnonzero(used)[0]) if used.any() else 0
@@ -145,8 +186,10 @@ def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train,
              np.round(before, 3), np.round(after, 3), "kept" if keep else "not kept", result.num_tracks, result.seconds)
     why = (f"held-aside error (pixels, depth) {np.round(before, 3).tolist()} -> {np.round(after, 3).tolist()} px: "
            f"bundle{odometry} {'kept' if keep else 'not kept'}")
+    if result.readout_s is not None:
+        why += f" (rolling-shutter readout {1000 * result.readout_s:.1f} ms)"
     return RefineOutcome(refined if keep else world_from_cam, "bundle" if keep else "none", gain,
-                         float(before[first]), float(after[first]), why)
+                         float(before[first]), float(after[first]), why, readout_s=result.readout_s if keep else None)
 
 
 def _depth_timestamps(frames: list[dict[str, Any]]) -> np.ndarray:
@@ -154,8 +197,8 @@ def _depth_timestamps(frames: list[dict[str, Any]]) -> np.ndarray:
 
 
 def _shared_error_candidate(kept: RefineOutcome, world_from_cam, timestamps, depth_ts, intrinsics, registered, train,
-                            pixels, depths, fixed, frames, factors, tau: float, config: RefineConfig
-                            ) -> RefineOutcome:  # noqa: ANN001
+                            pixels, depths, fixed, frames, factors, tau: float, config: RefineConfig,
+                            shutter: RollingShutter | None = None) -> RefineOutcome:  # noqa: ANN001
     """The bundle adjustment with the keypoints' shared per-frame error, when the odometry finds one
     (:mod:`stages.refine.shared_error`); it replaces the kept candidate when it passes the step guard and lowers
     the dense depth residual consistently over frame pairs (the held-aside keypoints share the error it models,
@@ -171,7 +214,7 @@ def _shared_error_candidate(kept: RefineOutcome, world_from_cam, timestamps, dep
         return kept
     bundle = dataclasses.replace(config.bundle, frame_sigma_px=shared_px)
     result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=bundle,
-                           pose_factors=factors)
+                           pose_factors=factors, shutter=shutter)
     refined = result.world_from_cam
     if not np.isfinite(refined[registered]).all():
         return dataclasses.replace(kept, reason=f"{kept.reason}; shared-error bundle not finite")
@@ -190,7 +233,8 @@ def _shared_error_candidate(kept: RefineOutcome, world_from_cam, timestamps, dep
     reason = f"keypoints' shared error {shared_px:.2f} px ({why}), bundle with it {verdict}: {test}"
     if not better:
         return dataclasses.replace(kept, reason=f"{kept.reason}; {reason}")
-    return RefineOutcome(refined, "bundle", None, kept.before, None, f"{kept.reason}; {reason}")
+    return RefineOutcome(refined, "bundle", None, kept.before, None, f"{kept.reason}; {reason}",
+                         readout_s=result.readout_s)
 
 
 def lower_residual(new: np.ndarray, old: np.ndarray, min_gain: float, min_t: float) -> tuple[bool, str]:
@@ -237,14 +281,16 @@ def _dense_frames(frames: list[dict[str, Any]], config: JointConfig):  # noqa: A
 
 
 def _joint_candidate(kept: RefineOutcome, world_from_cam, timestamps, intrinsics, registered, train, pixels, depths,
-                     score, fixed, pair_frames, frames, config: RefineConfig) -> RefineOutcome:
-    """The dense joint refinement against the candidate kept so far (synchronized or sparse)."""
+                     score, fixed, pair_frames, frames, config: RefineConfig,
+                     shutter: RollingShutter | None = None) -> RefineOutcome:
+    """The dense joint refinement against the candidate kept so far (synchronized or sparse); ``shutter``: the
+    rolling shutter with the bundle adjustment's readout, held."""
     depth_ts = _depth_timestamps(frames)
     edges = np.asarray(pair_frames, dtype=np.int64).reshape(-1, 2)
     edges = edges[registered[edges[:, 0]] & registered[edges[:, 1]]]
     joint = dataclasses.replace(config.joint, bundle=config.bundle)  # the same windows, noise and loss as the bundle
     result = joint_adjust(kept.world_from_cam, intrinsics, train, pixels, depths, _dense_frames(frames, joint),
-                          edges, timestamps, depth_ts, fixed=fixed, config=joint)
+                          edges, timestamps, depth_ts, fixed=fixed, config=joint, shutter=shutter)
     calib = result.calibration
     refined = result.world_from_cam
     if not np.isfinite(refined[registered]).all():
@@ -255,7 +301,7 @@ def _joint_candidate(kept: RefineOutcome, world_from_cam, timestamps, intrinsics
     if jump is not None:
         log.warning("joint refinement moved %s; not kept", jump)
         return dataclasses.replace(kept, reason=f"{kept.reason}; joint moved {jump}", calibration=calib)
-    pixel_kept, pixel_joint = score(kept.world_from_cam)[0], score(refined)[0]
+    pixel_kept, pixel_joint = score(kept.world_from_cam, kept.readout_s)[0], score(refined, kept.readout_s)[0]
     joint_res = kept_res = np.zeros(0)
     if not np.isfinite(pixel_kept) or pixel_joint <= (1.0 + config.joint_pixel_tolerance) * pixel_kept:
         # each trajectory scored with its own model of where the depth camera was (only when it can matter)
@@ -268,4 +314,4 @@ def _joint_candidate(kept: RefineOutcome, world_from_cam, timestamps, intrinsics
         return dataclasses.replace(kept, calibration=calib, reason=f"{kept.reason}; joint not kept: {why}")
     gain = float(pixel_kept / pixel_joint) if pixel_joint > 0 else None
     return RefineOutcome(refined, "joint", gain, float(pixel_kept), float(pixel_joint),
-                         f"joint kept over {kept.kept}: {why}", calib, refined)
+                         f"joint kept over {kept.kept}: {why}", calib, refined, kept.readout_s)

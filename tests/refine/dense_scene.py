@@ -15,6 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from stages.refine import Tracks
+from tests.refine.test_bundle import tracks_from_views
 
 WIDTH, HEIGHT = 160, 120
 INTRINSICS = np.array([130.0, 130.0, 79.5, 59.5])
@@ -111,7 +112,7 @@ def make_dense_scene(n: int = 24, seed: int = 0, colour_from_depth: np.ndarray |
         ray = np.array([(pix[k, 0] - cx) / fx, (pix[k, 1] - cy) / fy, 1.0]) * zc
         world.append(gt[anchors[k], :3, :3] @ ray + gt[anchors[k], :3, 3])
     world = np.array(world)
-    uvs, zs, ids, frames = [], [], [], []
+    uvs, zs, ids = [], [], []
     for f in range(n):
         cam = (world - gt[f, :3, 3]) @ gt[f, :3, :3]
         zc = cam[:, 2]
@@ -125,15 +126,7 @@ def make_dense_scene(n: int = 24, seed: int = 0, colour_from_depth: np.ndarray |
         uvs.append(uv)
         zs.append(maps[f][np.rint(uv[:, 1]).astype(int).clip(0, HEIGHT - 1), np.rint(uv[:, 0]).astype(int).clip(0, WIDTH - 1)])
         ids.append(idx)
-        frames.append(np.full(len(idx), f))
-    offsets = np.concatenate([[0], np.cumsum([len(i) for i in ids])])
-    point_id, frame = np.concatenate(ids), np.concatenate(frames)
-    keypoint = np.arange(len(point_id)) - offsets[frame]
-    sort = np.lexsort((frame, point_id))
-    point_id, frame, keypoint = point_id[sort], frame[sort], keypoint[sort]
-    _, track = np.unique(point_id, return_inverse=True)
-    tracks = Tracks(frame, keypoint, track, int(track.max()) + 1)
-    tracks = tracks.select(tracks.lengths() >= 2)
+    tracks, offsets = tracks_from_views(ids)
     return DenseScene(gt, times, np.tile(INTRINSICS, (n, 1)), maps, tracks, np.concatenate(uvs), np.concatenate(zs),
                       offsets)
 

@@ -71,7 +71,7 @@ def make_scene(
     rng = np.random.default_rng(seed)
     points = room_points(num_points, rng)
     gt = camera_path(n, yaw_per_frame_deg * n)
-    uvs, zs, ids, frames = [], [], [], []
+    uvs, zs, ids = [], [], []
     fx, fy, cx, cy = INTRINSICS
     for f in range(n):
         cam = (points - gt[f, :3, 3]) @ gt[f, :3, :3]  # cam_from_world applied: R^T (X - t)
@@ -83,9 +83,17 @@ def make_scene(
         sigma = depth_noise[0] + depth_noise[1] * z[idx] ** 2
         zs.append(z[idx] * (1.0 + depth_bias) + sigma * rng.normal(size=len(idx)))
         ids.append(idx)
-        frames.append(np.full(len(idx), f))
+    tracks, offsets = tracks_from_views(ids, max_track_length)
+    return Scene(gt, np.tile(INTRINSICS, (n, 1)), tracks, np.concatenate(uvs), np.concatenate(zs), offsets)
+
+
+def tracks_from_views(ids: list[np.ndarray], max_track_length: int = 0) -> tuple[Tracks, np.ndarray]:
+    """Tracks of the points each frame sees (ids[f]: point ids, in the order of the frame's keypoints) and the
+    keypoint offsets [N + 1] of the frames; tracks seen fewer than twice are dropped, and with
+    ``max_track_length`` > 0 longer ones are cut into pieces that long."""
+    n = len(ids)
     offsets = np.concatenate([[0], np.cumsum([len(i) for i in ids])])
-    point_id, frame = np.concatenate(ids), np.concatenate(frames)
+    point_id, frame = np.concatenate(ids), np.repeat(np.arange(n), [len(i) for i in ids])
     keypoint = np.arange(len(point_id)) - offsets[frame]
     sort = np.lexsort((frame, point_id))
     point_id, frame, keypoint = point_id[sort], frame[sort], keypoint[sort]
@@ -94,8 +102,7 @@ def make_scene(
         point_id = point_id.astype(np.int64) * n + rank // max_track_length
     _, track = np.unique(point_id, return_inverse=True)
     tracks = Tracks(frame, keypoint, track, int(track.max()) + 1)
-    tracks = tracks.select(tracks.lengths() >= 2)
-    return Scene(gt, np.tile(INTRINSICS, (n, 1)), tracks, np.concatenate(uvs), np.concatenate(zs), offsets)
+    return tracks.select(tracks.lengths() >= 2), offsets
 
 
 def perturb(world_from_cam: np.ndarray, seed: int, deg=(1.0, 2.0), cm=(3.0, 5.0)) -> np.ndarray:
