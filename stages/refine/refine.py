@@ -133,8 +133,8 @@ def rolling_shutter(world_from_cam: np.ndarray, timestamps: np.ndarray, intrinsi
     """The colour camera's rolling shutter for the bundle adjustment (None when ``config`` turns it off): the
     frames' body velocities from the synchronized poses [N x 4 x 4] at ``timestamps`` [N], and their image
     heights (from ``frames``, else 2 cy + 1 from ``intrinsics`` [N x 4])."""
-    if not config.rolling_shutter or len(world_from_cam) < 2:
-        return None
+    if not config.rolling_shutter or len(world_from_cam) < 2 or config.bundle.solver != "lm":
+        return None  # (the scipy cross-check solver has no readout unknown)
     if frames is not None and all(r.get("height") for r in frames):
         span = np.array([float(r["height"]) - 1.0 for r in frames])
     else:

@@ -157,3 +157,18 @@ def test_refine_config_refuses_a_bad_readout_bound() -> None:
 
     with pytest.raises(ValueError, match="max_readout_s"):
         RefineConfig(max_readout_s=0.0)
+
+
+def test_the_refine_stage_models_the_shutter_only_with_the_lm_solver() -> None:
+    import dataclasses
+
+    from stages.refine.config import RefineConfig
+    from stages.refine.refine import rolling_shutter
+
+    poses = hand_held(np.arange(4) / FPS)
+    k = np.tile(INTRINSICS, (4, 1))
+    shutter = rolling_shutter(poses, np.arange(4) / FPS, k, None, RefineConfig())
+    assert shutter is not None and np.allclose(shutter.row_span, 2 * INTRINSICS[3])
+    scipy_config = RefineConfig(bundle=dataclasses.replace(RefineConfig().bundle, solver="scipy"))
+    assert rolling_shutter(poses, np.arange(4) / FPS, k, None, scipy_config) is None
+    assert rolling_shutter(poses, np.arange(4) / FPS, k, None, RefineConfig(rolling_shutter=False)) is None
