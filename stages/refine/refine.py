@@ -47,7 +47,8 @@ class RefineOutcome:
     reason: str | None = None  # why the kept candidate won (or why the dense joint one did not)
     calibration: Calibration | None = None  # the joint refinement's estimate (also when not kept)
     joint_world_from_cam: np.ndarray | None = None  # [N x 4 x 4] the joint candidate (also when not kept)
-    readout_s: float | None = None  # the rolling shutter's readout estimated by the bundle adjustment
+    readout_s: float | None = None  # the rolling shutter's readout in the kept trajectory's camera model
+    readout_estimate_s: float | None = None  # the bundle adjustment's readout where it mattered, kept or not
 
 
 def largest_step_change(before: np.ndarray, after: np.ndarray, registered: np.ndarray, config: RefineConfig
@@ -121,9 +122,9 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
     if frames is None or not config.joint_enabled:
         return sparse
     held_shutter = None
-    if shutter is not None and sparse.readout_s is not None:
+    if shutter is not None and sparse.readout_estimate_s is not None:
         held_shutter = dataclasses.replace(shutter, velocity=body_velocity(sparse.world_from_cam, timestamps),
-                                           readout_s=sparse.readout_s, estimate=False)
+                                           readout_s=sparse.readout_estimate_s, estimate=False)
     return _joint_candidate(sparse, world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score,
                             fixed, pair_frames, frames, config, held_shutter)
 
@@ -170,7 +171,8 @@ def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train,
     jump = largest_step_change(world_from_cam, refined, registered, config)
     if jump is not None:
         log.warning("bundle adjustment moved %s; kept the synchronized poses", jump)
-        return RefineOutcome(world_from_cam, "none", None, None, None, f"bundle adjustment moved {jump}")
+        return RefineOutcome(world_from_cam, "none", None, None, None, f"bundle adjustment moved {jump}",
+                             readout_estimate_s=result.readout_s)
     after = score(refined, result.readout_s)  # each trajectory scored with its own model of the camera
     used = ~np.isnan(before) | ~np.isnan(after)
     keep = bool(used.any()) and bool(np.all(after[used] < before[used] * (1.0 - config.min_gain)))
@@ -189,7 +191,8 @@ def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train,
     if result.readout_s is not None:
         why += f" (rolling-shutter readout {1000 * result.readout_s:.1f} ms)"
     return RefineOutcome(refined if keep else world_from_cam, "bundle" if keep else "none", gain,
-                         float(before[first]), float(after[first]), why, readout_s=result.readout_s if keep else None)
+                         float(before[first]), float(after[first]), why, readout_s=result.readout_s if keep else None,
+                         readout_estimate_s=result.readout_s)
 
 
 def _depth_timestamps(frames: list[dict[str, Any]]) -> np.ndarray:
@@ -234,7 +237,7 @@ def _shared_error_candidate(kept: RefineOutcome, world_from_cam, timestamps, dep
     if not better:
         return dataclasses.replace(kept, reason=f"{kept.reason}; {reason}")
     return RefineOutcome(refined, "bundle", None, kept.before, None, f"{kept.reason}; {reason}",
-                         readout_s=result.readout_s)
+                         readout_s=result.readout_s, readout_estimate_s=result.readout_s)
 
 
 def lower_residual(new: np.ndarray, old: np.ndarray, min_gain: float, min_t: float) -> tuple[bool, str]:
@@ -301,7 +304,8 @@ def _joint_candidate(kept: RefineOutcome, world_from_cam, timestamps, intrinsics
     if jump is not None:
         log.warning("joint refinement moved %s; not kept", jump)
         return dataclasses.replace(kept, reason=f"{kept.reason}; joint moved {jump}", calibration=calib)
-    pixel_kept, pixel_joint = score(kept.world_from_cam, kept.readout_s)[0], score(refined, kept.readout_s)[0]
+    joint_readout = None if shutter is None else shutter.readout_s  # the joint's camera model
+    pixel_kept, pixel_joint = score(kept.world_from_cam, kept.readout_s)[0], score(refined, joint_readout)[0]
     joint_res = kept_res = np.zeros(0)
     if not np.isfinite(pixel_kept) or pixel_joint <= (1.0 + config.joint_pixel_tolerance) * pixel_kept:
         # each trajectory scored with its own model of where the depth camera was (only when it can matter)
@@ -314,4 +318,4 @@ def _joint_candidate(kept: RefineOutcome, world_from_cam, timestamps, intrinsics
         return dataclasses.replace(kept, calibration=calib, reason=f"{kept.reason}; joint not kept: {why}")
     gain = float(pixel_kept / pixel_joint) if pixel_joint > 0 else None
     return RefineOutcome(refined, "joint", gain, float(pixel_kept), float(pixel_joint),
-                         f"joint kept over {kept.kept}: {why}", calib, refined, kept.readout_s)
+                         f"joint kept over {kept.kept}: {why}", calib, refined, joint_readout, kept.readout_estimate_s)
