@@ -31,9 +31,9 @@ class RollingShutter:
     """velocity: [N x 6] body twists per second (rotation vector, translation); row_span: [N] image height
     minus one (pixels); readout_s: the readout time to start from; estimate: whether to estimate it (else
     held); max_readout_s: the estimate is kept within [0, max_readout_s] (the rows read from the top down);
-    timestamps: [N] s, when given the
-    bundle adjustment re-estimates the velocities from its current poses after every step (the initial ones
-    carry the initial poses' errors: 0.3 deg between frames 33 ms apart is 9 deg/s)."""
+    timestamps: [N] s; when given, the bundle adjustment re-estimates the velocities from its current poses
+    after every step (the initial ones carry the initial poses' errors: 0.3 deg between frames 33 ms apart is
+    9 deg/s)."""
 
     velocity: np.ndarray
     row_span: np.ndarray
