@@ -9,6 +9,16 @@ from .trajectory import Trajectory, interpolate_trajectory
 RIGID_TOLERANCE = 1e-5
 
 
+def invert_rigid(T: np.ndarray) -> np.ndarray:
+    """[... x 4 x 4] rigid transforms -> their inverses."""
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
 def check_rigid(world_from_cam: np.ndarray, what: str) -> None:
     """Raise ValueError unless every [N x 4 x 4] pose is finite with an orthonormal, det +1 rotation."""
     poses = np.asarray(world_from_cam, dtype=np.float64)

@@ -65,7 +65,9 @@ from scipy.spatial.transform import Rotation
 
 from .config import LOSSES, SOLVERS, BundleConfig  # defined there so that reading them imports no scipy; re-exported
 from .pose_factors import PoseFactors, adjoint, left_errors, whitening
-from .rolling_shutter import RollingShutter, motion_during_readout, row_phase, shutter_points
+from stages.common.poses import invert_rigid as _invert
+
+from .rolling_shutter import RollingShutter, body_velocity, motion_during_readout, row_phase, shutter_points
 from .schur import PointSchur, sum_blocks
 from .tracks import Tracks
 
@@ -238,8 +240,6 @@ class _WindowProblem:
 
     def update_velocity(self, x: np.ndarray) -> None:
         """Re-estimate the frames' body velocities from the poses at x (needs the shutter's timestamps)."""
-        from .joint import body_velocity  # joint imports this module
-
         self.obs_velocity = body_velocity(_invert(self.poses(x)), self.shutter.timestamps)[self.obs_frame]
         self._cache_x = None
 
@@ -453,16 +453,6 @@ def _add_factor_terms(problem: _WindowProblem, x: np.ndarray, config: BundleConf
             ok = problem.free[fr1] & problem.free[fr2]
             blocks = w[ok, None, None] * np.einsum("eri,erj->eij", J1[ok], J2[ok])
             np.add.at(H_blocks, (idx[fr1[ok]], slice(None), idx[fr2[ok]], slice(None)), blocks)
-
-
-def _invert(T: np.ndarray) -> np.ndarray:
-    """[... x 4 x 4] rigid transforms -> their inverses."""
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
 
 
 def lift(uv: np.ndarray, z: np.ndarray, k: np.ndarray) -> np.ndarray:

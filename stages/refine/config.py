@@ -193,7 +193,7 @@ class RefineConfig:
     joint_min_gain: float = 0.05  # fast_motion: a 3% drop came with +18% ATE; TUM: 19% with -5% (docs/refinement.md)
     joint_min_t: float = 2.0
     # The colour camera's rolling shutter in the keypoint residuals (stages.refine.rolling_shutter): its readout
-    # time is estimated by the bundle adjustment, within +-max_readout_s, and held in the joint refinement.
+    # time is estimated by the bundle adjustment, within [0, max_readout_s], and held in the joint refinement.
     rolling_shutter: bool = True
     max_readout_s: float = 0.05
     # ... and modelled only where that readout moves the top and bottom rows by at least this much at the

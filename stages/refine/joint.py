@@ -75,7 +75,7 @@ from .bundle import (
     _track_filter,
 )
 from .config import BundleConfig, JointConfig  # BundleConfig: re-exported, as before
-from .rolling_shutter import RollingShutter, row_phase, shutter_points
+from .rolling_shutter import RollingShutter, body_velocity, row_phase, shutter_points  # body_velocity: re-exported
 from .schur import PointSchur, sum_blocks
 from .tracks import Tracks
 
@@ -227,25 +227,6 @@ class JointResult:
 def _exp_rigid(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """[K x 6] (rotation vector, translation) -> rotations [K x 3 x 3], translations [K x 3] (t taken as is)."""
     return Rotation.from_rotvec(xi[:, :3]).as_matrix(), xi[:, 3:].copy()
-
-
-def body_velocity(world_from_cam: np.ndarray, timestamps: np.ndarray) -> np.ndarray:
-    """[N x 6] body twists per second (rotation vector, translation in the camera frame) from the
-    neighbouring poses (central differences; one-sided at the ends; 0 for a single frame).
-
-    world_from_cam: [N x 4 x 4]; timestamps: [N] s."""
-    n = len(world_from_cam)
-    out = np.zeros((n, 6))
-    if n < 2:
-        return out
-    a = np.clip(np.arange(n) - 1, 0, n - 1)
-    b = np.clip(np.arange(n) + 1, 0, n - 1)
-    rel = _invert(world_from_cam[a]) @ world_from_cam[b]  # cam_a_from_cam_b
-    dt = np.asarray(timestamps, dtype=np.float64)[b] - np.asarray(timestamps, dtype=np.float64)[a]
-    dt = np.where(np.abs(dt) > 1e-9, dt, np.inf)
-    out[:, :3] = Rotation.from_matrix(rel[:, :3, :3]).as_rotvec() / dt[:, None]
-    out[:, 3:] = rel[:, :3, 3] / dt[:, None]
-    return out
 
 
 def depth_trajectory(world_from_cam: np.ndarray, timestamps: np.ndarray, depth_timestamps: np.ndarray | None,

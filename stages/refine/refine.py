@@ -28,9 +28,9 @@ from .config import RefineConfig  # defined there (no scipy); re-exported
 from .consistency import pair_residuals
 from .factor_timing import estimate_time_offset, time_aligned
 from .holdout import holdout_error, holdout_triangulation_error, split_holdout
-from .joint import Calibration, JointConfig, body_velocity, dense_frame, depth_trajectory, joint_adjust, undistort_depth
+from .joint import Calibration, JointConfig, dense_frame, depth_trajectory, joint_adjust, undistort_depth
 from .odometry import dense_odometry
-from .rolling_shutter import RollingShutter
+from .rolling_shutter import RollingShutter, body_velocity
 from .shared_error import shared_keypoint_error
 from .tracks import build_tracks
 

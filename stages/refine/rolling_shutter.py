@@ -4,7 +4,7 @@ A rolling shutter reads the rows one after the other: row v of frame f is seen a
 t_f + phi_v r, phi_v = v / (H - 1) - 0.5 (the middle row at the timestamp, as the ground truth and the
 synthetic sensor have it), r the readout time from the top row to the bottom one. In between the camera
 moves with the frame's body velocity xi_f = (omega, v) (per second, in the camera frame, as
-:func:`stages.refine.joint.body_velocity` estimates it from the neighbouring poses):
+:func:`body_velocity` estimates it from the neighbouring poses):
 world_from_cam(t + s) = world_from_cam(t) exp(s xi), so a point p in the camera at t_f is, to first order,
 
     p_s = p - s (omega x p) - s v,    s = phi_v r
@@ -24,6 +24,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
+
+from stages.common.poses import invert_rigid
 
 
 @dataclass
@@ -75,6 +78,25 @@ class RollingShutter:
                               self.max_readout_s, self.timestamps)
 
 
+def body_velocity(world_from_cam: np.ndarray, timestamps: np.ndarray) -> np.ndarray:
+    """[N x 6] body twists per second (rotation vector, translation in the camera frame) from the
+    neighbouring poses (central differences; one-sided at the ends; 0 for a single frame).
+
+    world_from_cam: [N x 4 x 4]; timestamps: [N] s."""
+    n = len(world_from_cam)
+    out = np.zeros((n, 6))
+    if n < 2:
+        return out
+    a = np.clip(np.arange(n) - 1, 0, n - 1)
+    b = np.clip(np.arange(n) + 1, 0, n - 1)
+    rel = invert_rigid(world_from_cam[a]) @ world_from_cam[b]  # cam_a_from_cam_b
+    dt = np.asarray(timestamps, dtype=np.float64)[b] - np.asarray(timestamps, dtype=np.float64)[a]
+    dt = np.where(np.abs(dt) > 1e-9, dt, np.inf)
+    out[:, :3] = Rotation.from_matrix(rel[:, :3, :3]).as_rotvec() / dt[:, None]
+    out[:, 3:] = rel[:, :3, 3] / dt[:, None]
+    return out
+
+
 def row_phase(rows: np.ndarray, row_span: np.ndarray) -> np.ndarray:
     """[O] phi = v / (H - 1) - 0.5 of each observation's image row v [O] (row_span [O] = H - 1)."""
     return np.asarray(rows, dtype=np.float64) / row_span - 0.5
@@ -103,15 +125,9 @@ def observation_cameras(cam_from_world: np.ndarray, frame: np.ndarray, rows: np.
                         ) -> np.ndarray:
     """[O x 4 x 4] cam_from_world of each observation at its row's time: exp(s xi_f)^-1 applied to its frame's
     camera [N x 4 x 4] (frame [O], image rows [O]; the shutter's velocities, row spans and readout)."""
-    from scipy.spatial.transform import Rotation
-
     s = shutter.readout_s * row_phase(rows, shutter.row_span[frame])
     xi = s[:, None] * shutter.velocity[frame]
     step = np.tile(np.eye(4), (len(frame), 1, 1))  # cam(t_f) from cam(t_f + s)
     step[:, :3, :3] = Rotation.from_rotvec(xi[:, :3]).as_matrix()
     step[:, :3, 3] = xi[:, 3:]
-    inverse = np.zeros_like(step)
-    inverse[:, :3, :3] = np.swapaxes(step[:, :3, :3], 1, 2)
-    inverse[:, :3, 3] = -np.einsum("oji,oj->oi", step[:, :3, :3], step[:, :3, 3])
-    inverse[:, 3, 3] = 1.0
-    return inverse @ cam_from_world[frame]
+    return invert_rigid(step) @ cam_from_world[frame]

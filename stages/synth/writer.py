@@ -43,13 +43,6 @@ from .sensor import ColorCamera, depth_sensor, depth_to_png_units, disparity_bia
 logger = logging.getLogger("syncpose.synth")
 
 SYNTH_VERSION = 2  # 2: a rolling-shutter image keeps its rolling shutter under motion blur (sensor._motion_blur)
-
-
-def record_version(config: SynthConfig) -> int:
-    """The generator version a sequence's record carries: the newest version that changed what ``config``
-    renders (a sequence without motion-blurred rolling-shutter frames renders as in version 1, so a folder
-    rendered then is still current and is not re-rendered)."""
-    return SYNTH_VERSION if config.sensor.rolling_shutter_s > 0 and config.sensor.exposure_time_s > 0 else 1
 MARKER = "synth.json"
 DATASET_LIST = "dataset_list_training.txt"
 DEMO_SEED_FAMILIES: tuple[tuple[str, str, int], ...] = (
@@ -80,6 +73,13 @@ def frame_timestamps(config: SynthConfig) -> np.ndarray:
     if np.any(np.diff(ts) <= 0):
         raise ValueError(f"fps {config.fps} is too high for microsecond timestamps")
     return ts
+
+
+def record_version(config: SynthConfig) -> int:
+    """The generator version a sequence's record carries: the newest version that changed what ``config``
+    renders (a sequence without motion-blurred rolling-shutter frames renders as in version 1, so a folder
+    rendered then is still current and is not re-rendered)."""
+    return SYNTH_VERSION if config.sensor.rolling_shutter_s > 0 and config.sensor.exposure_time_s > 0 else 1
 
 
 def _record(config: SynthConfig, seed: int) -> dict[str, Any]:
