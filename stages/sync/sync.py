@@ -163,24 +163,27 @@ def pose_loop_candidates(world_from_cam: np.ndarray, registered: np.ndarray, kno
         return np.zeros((0, 2), np.int64)
     centres = world_from_cam[idx, :3, 3]
     axes = world_from_cam[idx, :3, 2]
-    tree = cKDTree(centres)
     cos_limit = np.cos(np.radians(config.loop_max_angle_deg))
-    found: list[tuple[int, int]] = []
-    for a, near in enumerate(tree.query_ball_point(centres, r=config.loop_max_distance_m)):
-        i = int(idx[a])
-        options = []
-        for b in near:
-            j = int(idx[b])
-            if abs(i - j) < config.loop_min_gap or (min(i, j), max(i, j)) in known:
-                continue
-            cos = float(axes[a] @ axes[b])
-            if cos >= cos_limit:
-                options.append((float(np.linalg.norm(centres[a] - centres[b])) + (1 - cos), j))
-        for _, j in sorted(options)[: config.loop_per_frame]:
-            found.append((min(i, j), max(i, j)))
-    if not found:
+    near = cKDTree(centres).query_pairs(r=config.loop_max_distance_m, output_type="ndarray")  # [Q x 2] a < b
+    near = np.concatenate([near, near[:, ::-1]]).astype(np.int64)  # each frame picks among its own neighbours
+    i, j = idx[near[:, 0]], idx[near[:, 1]]
+    lo, hi = np.minimum(i, j), np.maximum(i, j)
+    keep = np.abs(i - j) >= config.loop_min_gap
+    if known:
+        known_keys = np.array([a * (int(idx[-1]) + 1) + b for a, b in known if 0 <= a <= b <= idx[-1]], np.int64)
+        keep &= ~np.isin(lo * (int(idx[-1]) + 1) + hi, known_keys)
+    near, i, j, lo, hi = near[keep], i[keep], j[keep], lo[keep], hi[keep]
+    cos = np.einsum("pk,pk->p", axes[near[:, 0]], axes[near[:, 1]])
+    keep = cos >= cos_limit
+    near, i, j, lo, hi, cos = near[keep], i[keep], j[keep], lo[keep], hi[keep], cos[keep]
+    if not len(near):
         return np.zeros((0, 2), np.int64)
-    return np.unique(np.array(found, dtype=np.int64), axis=0)
+    score = np.linalg.norm(centres[near[:, 0]] - centres[near[:, 1]], axis=1) + (1 - cos)
+    order = np.lexsort((j, score, i))  # per frame i: closest and best aligned first, ties by frame
+    i, lo, hi = i[order], lo[order], hi[order]
+    rank = np.arange(len(i)) - np.searchsorted(i, i, side="left")
+    chosen = rank < config.loop_per_frame
+    return np.unique(np.stack([lo[chosen], hi[chosen]], axis=1), axis=0)
 
 
 def predicted_overlap(store: FeatureStore, world_from_cam: np.ndarray, cameras: np.ndarray, pairs: np.ndarray,
