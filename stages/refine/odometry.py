@@ -67,20 +67,22 @@ log = logging.getLogger("syncpose.refine")
 
 
 class _RGBDImages:
-    """Frames as Open3D RGB-D images (grey + metric depth; ``tensor``: Open3D's tensor images, for the point-to-plane
-    term), undistorted to the pinhole model where the camera has distortion; the last few are cached (each frame
-    is used by the next ``max(gaps)`` frames)."""
+    """Frames as Open3D RGB-D images (grey + metric depth), undistorted to the pinhole model where the camera has
+    distortion, each frame decoded once for every term asked for (``legacy``: the hybrid term's images,
+    ``tensor``: Open3D's tensor images, for the point-to-plane term); the last few are cached (each frame is used
+    by the next ``max(gaps)`` frames)."""
 
-    def __init__(self, frames: list[dict[str, Any]], config: OdometryConfig, keep: int, tensor: bool = False) -> None:
-        self.frames, self.config, self.keep, self.tensor = frames, config, keep, tensor
-        self.cache: OrderedDict[int, tuple[Any, int] | None] = OrderedDict()
+    def __init__(self, frames: list[dict[str, Any]], config: OdometryConfig, keep: int,
+                 kinds: tuple[str, ...] = ("legacy",)) -> None:
+        self.frames, self.config, self.keep, self.kinds = frames, config, keep, kinds
+        self.cache: OrderedDict[int, tuple[dict[str, Any], int] | None] = OrderedDict()
 
     def camera(self, f: int) -> Camera:
         return Camera.from_row(self.frames[f])
 
-    def read(self, f: int) -> tuple[Any, int] | None:
-        """(Open3D RGBDImage, number of valid depth pixels) of frame f, or None when it cannot be read. Touches
-        no shared state, so frames can be read on several threads (OpenCV's decoding releases the GIL)."""
+    def read(self, f: int) -> tuple[dict[str, Any], int] | None:
+        """({kind: Open3D RGB-D image}, number of valid depth pixels) of frame f, or None when it cannot be read.
+        Touches no shared state, so frames can be read on several threads (OpenCV's decoding releases the GIL)."""
         import cv2
         import open3d as o3d
 
@@ -97,16 +99,18 @@ class _RGBDImages:
         step = decimation(self.camera(f).width, self.config.max_width)
         if step > 1:
             grey, depth = _block_mean(grey.astype(np.float32), step).astype(np.uint8), _block_depth(depth, step)
-        valid = int(np.count_nonzero(depth))
-        if self.tensor:  # the point-to-plane term reads only the depth; the image API still wants 3 colour channels
+        images: dict[str, Any] = {}
+        if "tensor" in self.kinds:  # the point-to-plane term reads only the depth; the image API wants 3 channels
             colour = np.repeat(np.ascontiguousarray(grey, dtype=np.float32)[..., None] / 255.0, 3, axis=2)
-            return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3d.core.Tensor(colour)), o3d.t.geometry.Image(
-                o3d.core.Tensor(np.ascontiguousarray(depth, dtype=np.float32)[..., None]))), valid
-        image = o3d.geometry.RGBDImage.create_from_color_and_depth(
-            o3d.geometry.Image(np.ascontiguousarray(grey)),
-            o3d.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),
-            depth_scale=1.0, depth_trunc=self.config.max_depth_m, convert_rgb_to_intensity=True)
-        return image, valid
+            images["tensor"] = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3d.core.Tensor(colour)),
+                                                        o3d.t.geometry.Image(o3d.core.Tensor(
+                                                            np.ascontiguousarray(depth, dtype=np.float32)[..., None])))
+        if "legacy" in self.kinds:
+            images["legacy"] = o3d.geometry.RGBDImage.create_from_color_and_depth(
+                o3d.geometry.Image(np.ascontiguousarray(grey)),
+                o3d.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),
+                depth_scale=1.0, depth_trunc=self.config.max_depth_m, convert_rgb_to_intensity=True)
+        return images, int(np.count_nonzero(depth))
 
     def load(self, wanted: np.ndarray, pool: ThreadPoolExecutor) -> None:
         """Make frames ``wanted`` [K] available in ``cache`` (reading the missing ones on ``pool``), dropping the
@@ -132,19 +136,30 @@ def decimated_intrinsics(camera: Camera, step: int) -> tuple[int, int, float, fl
             (camera.cx - (step - 1) / 2) / step, (camera.cy - (step - 1) / 2) / step)
 
 
-def _block_mean(image: np.ndarray, step: int) -> np.ndarray:
-    """[H x W] -> [H/step x W/step] means of step x step blocks (a partial last row/column is dropped)."""
+def _block_parts(image: np.ndarray, step: int) -> list[list[np.ndarray]]:
+    """[H x W] -> step x step strided views [H/step x W/step]: part [r][c] holds pixel (r, c) of every block (a
+    partial last row/column is dropped)."""
     h, w = image.shape[0] // step, image.shape[1] // step
-    return image[: h * step, : w * step].reshape(h, step, w, step).mean(axis=(1, 3))
+    return [[image[r : h * step : step, c : w * step : step] for c in range(step)] for r in range(step)]
+
+
+def _block_mean(image: np.ndarray, step: int) -> np.ndarray:
+    """[H x W] -> [H/step x W/step] means of step x step blocks (a partial last row/column is dropped): each block
+    row summed left to right, then the rows top to bottom (the order numpy's mean over the block axes takes for
+    2 x 2 blocks), on strided views, several times faster than reducing the interleaved axes."""
+    rows = [sum(part[1:], part[0]) for part in _block_parts(image, step)]
+    return sum(rows[1:], rows[0]) / image.dtype.type(step * step)
 
 
 def _block_depth(depth: np.ndarray, step: int) -> np.ndarray:
     """Block means of a depth map where the whole block is valid and flat (spread within 5% of its depth),
     else 0: averaging across a depth edge would invent points between the surfaces."""
-    h, w = depth.shape[0] // step, depth.shape[1] // step
-    blocks = depth[: h * step, : w * step].reshape(h, step, w, step)
-    lo, hi = blocks.min(axis=(1, 3)), blocks.max(axis=(1, 3))
-    return np.where((lo > 0) & (hi - lo <= 0.05 * lo), blocks.mean(axis=(1, 3)), 0.0).astype(np.float32)
+    parts = [p for row in _block_parts(depth, step) for p in row]
+    lo, hi = parts[0].copy(), parts[0].copy()
+    for part in parts[1:]:
+        np.minimum(lo, part, out=lo)
+        np.maximum(hi, part, out=hi)
+    return np.where((lo > 0) & (hi - lo <= 0.05 * lo), _block_mean(depth, step), 0.0).astype(np.float32)
 
 
 def _rounded(trans: np.ndarray, info: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -181,9 +196,9 @@ def dense_odometry(frames: list[dict[str, Any]], world_from_cam: np.ndarray, reg
     ``lower_closure`` (both; the one whose triangle closure is smaller, when both close enough triangles) or
     ``both`` (the two sets together, each weighted by its own closure)."""
     if config.method not in ("lower_closure", "both"):
-        return _odometry_with(frames, world_from_cam, registered, config, pairs, config.method)
-    hybrid = _odometry_with(frames, world_from_cam, registered, config, pairs, "hybrid")
-    plane = _odometry_with(frames, world_from_cam, registered, config, pairs, "point_to_plane")
+        return _odometry_terms(frames, world_from_cam, registered, config, pairs, (config.method,))[config.method]
+    results = _odometry_terms(frames, world_from_cam, registered, config, pairs, ("hybrid", "point_to_plane"))
+    hybrid, plane = results["hybrid"], results["point_to_plane"]
     if config.method == "both":  # each set weighted by its own closure; a pair's two results err partly apart
         log.info("dense odometry: both terms kept (triangle closure hybrid %s, point-to-plane %s)",
                  _mm(*closure_noise(hybrid)), _mm(*closure_noise(plane)))
@@ -208,11 +223,12 @@ def _mm(closure: float | None, triangles: int) -> str:
     return "none" if closure is None else f"{closure * 1000:.2f} mm on {triangles} triangles"
 
 
-def _odometry_with(frames: list[dict[str, Any]], world_from_cam: np.ndarray, registered: np.ndarray,
-                   config: OdometryConfig, pairs: np.ndarray | None, term: str) -> PoseFactors:
-    """:func:`dense_odometry` with one ``term``: ``hybrid`` (Open3D's legacy photometric + depth odometry) or
-    ``point_to_plane`` (its tensor odometry on the depth alone, with the point-to-point information matrix of the
-    result, the same shape as the hybrid's)."""
+def _odometry_terms(frames: list[dict[str, Any]], world_from_cam: np.ndarray, registered: np.ndarray,
+                    config: OdometryConfig, pairs: np.ndarray | None, terms: tuple[str, ...]) -> dict[str, PoseFactors]:
+    """:func:`dense_odometry` with each of ``terms``: ``hybrid`` (Open3D's legacy photometric + depth odometry)
+    and/or ``point_to_plane`` (its tensor odometry on the depth alone, with the point-to-point information matrix
+    of the result, the same shape as the hybrid's). One pass over the pairs: each frame is read once for all terms.
+    -> {term: factors}"""
     import open3d as o3d
 
     start = time.perf_counter()
@@ -234,38 +250,36 @@ def _odometry_with(frames: list[dict[str, Any]], world_from_cam: np.ndarray, reg
         pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         pairs = pairs[registered[pairs[:, 0]] & registered[pairs[:, 1]]]
         keep = 2 * batch  # given pairs may touch two new frames each
-    images = _RGBDImages(frames, config, keep=keep, tensor=term == "point_to_plane")
-    intrinsic: dict[Camera, Any] = {}
+    kind = {"hybrid": "legacy", "point_to_plane": "tensor"}
+    images = _RGBDImages(frames, config, keep=keep, kinds=tuple(kind[t] for t in terms))
+    intrinsic: dict[tuple[str, Camera], Any] = {}
     cam_from_world = np.linalg.inv(world_from_cam)
 
-    def align(pair: np.ndarray) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, int] | None:
+    def align(term: str, pair: np.ndarray) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, int] | None:
         """Open3D's odometry for one pair (it releases the GIL: the batch's threads run in parallel)."""
         a, b = int(pair[0]), int(pair[1])
         source, target = images.cache.get(a), images.cache.get(b)
         if source is None or target is None:
             return None
         init = cam_from_world[b] @ world_from_cam[a]  # cam_b_from_cam_a
+        K = intrinsic[term, images.camera(a)]
+        src, tgt = source[0][kind[term]], target[0][kind[term]]
         if term == "point_to_plane":
-            K = intrinsic[images.camera(a)]
             try:
-                result = tensor.rgbd_odometry_multi_scale(source[0], target[0], K, o3d.core.Tensor(init), 1.0,
-                                                          config.max_depth_m, criteria, tensor.Method.PointToPlane,
-                                                          loss)
-                info = tensor.compute_odometry_information_matrix(source[0].depth, target[0].depth, K,
-                                                                  result.transformation, config.max_depth_diff_m,
-                                                                  1.0, config.max_depth_m)
+                result = tensor.rgbd_odometry_multi_scale(src, tgt, K, o3d.core.Tensor(init), 1.0, config.max_depth_m,
+                                                          criteria, tensor.Method.PointToPlane, loss)
+                info = tensor.compute_odometry_information_matrix(src.depth, tgt.depth, K, result.transformation,
+                                                                  config.max_depth_diff_m, 1.0, config.max_depth_m)
             except RuntimeError:  # "Singular 6x6 linear system": too few depth points overlap (a refused pair)
                 return False, init, init, np.zeros((6, 6)), source[1]
             return result.fitness > 0, init, result.transformation.numpy(), info.numpy(), source[1]
-        ok, trans, info = odometry.compute_rgbd_odometry(source[0], target[0], intrinsic[images.camera(a)], init,
-                                                         jacobian, option)
+        ok, trans, info = odometry.compute_rgbd_odometry(src, tgt, K, init, jacobian, option)
         return ok, init, np.asarray(trans), np.asarray(info), source[1]
 
-    a_out, b_out, meas, info_out = [], [], [], []
-    refused = {"failed": 0, "overlap": 0, "moved": 0}
+    kept: dict[str, tuple[list, list, list, list]] = {t: ([], [], [], []) for t in terms}
+    refused = {t: {"failed": 0, "overlap": 0, "moved": 0} for t in terms}
+    seconds = dict.fromkeys(terms, 0.0)
     threads = o3d.utility.get_max_threads()
-    if term == "point_to_plane":  # its sums' order follows Open3D's own threads: with one each, runs are equal
-        o3d.utility.set_max_threads(1)
     try:
         with ThreadPoolExecutor(max_workers=workers) as pool:
             for lo in range(0, len(pairs), batch):
@@ -273,42 +287,59 @@ def _odometry_with(frames: list[dict[str, Any]], world_from_cam: np.ndarray, reg
                 images.load(np.unique(chunk), pool)
                 for f in np.unique(chunk):
                     camera = images.camera(int(f))
-                    if camera not in intrinsic:
-                        w, h, fx, fy, cx, cy = decimated_intrinsics(camera, decimation(camera.width, config.max_width))
-                        intrinsic[camera] = (o3d.core.Tensor(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]))
-                                             if term == "point_to_plane" else
-                                             o3d.camera.PinholeCameraIntrinsic(w, h, fx, fy, cx, cy))
-                for (a, b), result in zip(chunk, pool.map(align, chunk)):
-                    if result is None:
-                        continue
-                    ok, init, trans, info, valid = result
-                    n = float(info[5, 5])  # the number of correspondences
-                    if not ok or n <= 0 or not np.isfinite(trans).all():
-                        refused["failed"] += 1
-                        continue
-                    if n < config.min_overlap * valid:
-                        refused["overlap"] += 1
-                        continue
-                    change = np.linalg.inv(init) @ trans
-                    if (np.linalg.norm(change[:3, 3]) > config.max_change_m
-                            or np.degrees(rotation_angle(change[None, :3, :3])[0]) > config.max_change_deg):
-                        refused["moved"] += 1
-                        continue
-                    trans, info = _rounded(trans, info)
-                    a_out.append(a)
-                    b_out.append(b)
-                    meas.append(trans)
-                    info_out.append(info / n)
+                    w, h, fx, fy, cx, cy = decimated_intrinsics(camera, decimation(camera.width, config.max_width))
+                    intrinsic.setdefault(("point_to_plane", camera), o3d.core.Tensor(
+                        np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])))
+                    intrinsic.setdefault(("hybrid", camera), o3d.camera.PinholeCameraIntrinsic(w, h, fx, fy, cx, cy))
+                for term in terms:
+                    # the point-to-plane sums' order follows Open3D's own threads: with one each, runs are equal
+                    o3d.utility.set_max_threads(1 if term == "point_to_plane" else threads)
+                    began = time.perf_counter()
+                    results = list(pool.map(lambda pair: align(term, pair), chunk))
+                    seconds[term] += time.perf_counter() - began
+                    for (a, b), result in zip(chunk, results):
+                        _keep_result(a, b, result, config, kept[term], refused[term])
     finally:
         o3d.utility.set_max_threads(threads)
-    if not a_out:
-        log.info("dense odometry: none of %d pairs kept (refused: %s)", len(pairs), refused)
-        return PoseFactors.empty()
-    factors = weighted(PoseFactors(np.array(a_out), np.array(b_out), np.array(meas), np.array(info_out)), config)
-    log.info("dense odometry (%s): %d of %d pairs kept (refused: %s), noise %s, in %.1f s", term, len(factors),
-             len(pairs), refused, "fixed" if factors.noise_m is None else f"{factors.noise_m * 1000:.2f} mm",
-             time.perf_counter() - start)
-    return factors
+    out = {}
+    for term in terms:
+        a_out, b_out, meas, info_out = kept[term]
+        if not a_out:
+            log.info("dense odometry (%s): none of %d pairs kept (refused: %s)", term, len(pairs), refused[term])
+            out[term] = PoseFactors.empty()
+            continue
+        factors = weighted(PoseFactors(np.array(a_out), np.array(b_out), np.array(meas), np.array(info_out)), config)
+        log.info("dense odometry (%s): %d of %d pairs kept (refused: %s), noise %s, aligned in %.1f s", term,
+                 len(factors), len(pairs), refused[term],
+                 "fixed" if factors.noise_m is None else f"{factors.noise_m * 1000:.2f} mm", seconds[term])
+        out[term] = factors
+    log.info("dense odometry: %s in %.1f s (reading the frames %.1f s)", " and ".join(terms),
+             time.perf_counter() - start, time.perf_counter() - start - sum(seconds.values()))
+    return out
+
+
+def _keep_result(a: int, b: int, result: tuple[bool, np.ndarray, np.ndarray, np.ndarray, int] | None,
+                 config: OdometryConfig, kept: tuple[list, list, list, list], refused: dict[str, int]) -> None:
+    """Append one pair's alignment to ``kept`` (a, b, measurement, information / N) when it passes the gates
+    (module docstring), else count why it did not in ``refused``."""
+    if result is None:
+        return
+    ok, init, trans, info, valid = result
+    n = float(info[5, 5])  # the number of correspondences
+    if not ok or n <= 0 or not np.isfinite(trans).all():
+        refused["failed"] += 1
+        return
+    if n < config.min_overlap * valid:
+        refused["overlap"] += 1
+        return
+    change = np.linalg.inv(init) @ trans
+    if (np.linalg.norm(change[:3, 3]) > config.max_change_m
+            or np.degrees(rotation_angle(change[None, :3, :3])[0]) > config.max_change_deg):
+        refused["moved"] += 1
+        return
+    trans, info = _rounded(trans, info)
+    for column, value in zip(kept, (a, b, trans, info / n)):
+        column.append(value)
 
 
 def closure_noise(factors: PoseFactors) -> tuple[float | None, int]:

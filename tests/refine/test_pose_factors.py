@@ -190,11 +190,11 @@ def test_lower_closure_keeps_the_term_whose_triangles_close_better(monkeypatch, 
     made = {"hybrid": _chain_factors(30, hybrid_m, 1), "point_to_plane": _chain_factors(30, plane_m, 2)}
     calls = []
 
-    def fake(frames, world_from_cam, registered, config, pairs, term):  # noqa: ANN001, ANN202
-        calls.append(term)
-        return made[term]
+    def fake(frames, world_from_cam, registered, config, pairs, terms):  # noqa: ANN001, ANN202
+        calls.extend(terms)
+        return {term: made[term] for term in terms}
 
-    monkeypatch.setattr(odometry, "_odometry_with", fake)
+    monkeypatch.setattr(odometry, "_odometry_terms", fake)
     chosen = dense_odometry([], np.eye(4)[None].repeat(30, 0), np.ones(30, dtype=bool),
                             OdometryConfig(method="lower_closure"))
     assert sorted(calls) == ["hybrid", "point_to_plane"] and chosen is made[want]
