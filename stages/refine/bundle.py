@@ -77,6 +77,28 @@ MIN_POINT_DEPTH_M = 0.05  # an observation whose initial point lies closer (or b
 DEPTH_CLAMP_M = 1e-3  # projections clamp z here during iterations so a step cannot divide by zero
 
 
+@dataclass(frozen=True)
+class ReadoutProbe:
+    """Stop estimating a rolling shutter early when it is not there: after ``iterations`` iterations of the
+    first window, a readout that moves the rows by less than ``min_shift_px`` (at ``focal_px``, the sequence's
+    median angular speed: :meth:`RollingShutter.shift_px`) raises :class:`ReadoutNotSeen`. Used only where the
+    first window moves at least as fast as the whole sequence (so it shows a shutter the sequence has)."""
+
+    iterations: int
+    min_shift_px: float
+    focal_px: float
+
+
+class ReadoutNotSeen(Exception):
+    """The readout probe's verdict: after ``iterations`` iterations the readout ``readout_s`` moves the rows by
+    ``shift_px`` only."""
+
+    def __init__(self, readout_s: float, iterations: int, shift_px: float) -> None:
+        super().__init__(f"readout {1000 * readout_s:.1f} ms after {iterations} iterations moves the rows by "
+                         f"{shift_px:.2f} px")
+        self.readout_s, self.iterations, self.shift_px = readout_s, iterations, shift_px
+
+
 @dataclass
 class BundleResult:
     """world_from_cam: [N x 4 x 4] float64 refined poses. Costs are the robust cost
@@ -333,8 +355,12 @@ class _WindowProblem:
         return out
 
 
-def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig) -> tuple[np.ndarray, int, str]:
-    """Minimise the robust cost of ``problem`` from x0. Returns (x, iterations, reason it stopped).
+def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig,
+                         probe: tuple[int, Callable[[float], float], float] | None = None,
+                         ) -> tuple[np.ndarray, int, str]:
+    """Minimise the robust cost of ``problem`` from x0. Returns (x, iterations, reason it stopped). ``probe``:
+    (iteration, readout -> row shift in px, least shift) raises :class:`ReadoutNotSeen` after that iteration when
+    the shift of the current readout is below the least.
 
     Each iteration: IRLS weights rho'(|r_block|^2) per residual block, normal equations from the
     per-observation Jacobian blocks, damping lambda * diag(H) (Marquardt), points eliminated with the
@@ -425,6 +451,8 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig) -> tuple
         if problem.shutter is not None and problem.shutter.timestamps is not None:
             problem.update_velocity(x)
             cost = problem.cost(x, config)
+        if probe is not None and it == probe[0] and probe[1](problem.readout) < probe[2]:
+            raise ReadoutNotSeen(problem.readout, it, probe[1](problem.readout))
         if decrease < config.function_tolerance * cost:
             reason = "function_tolerance"
             break
@@ -489,6 +517,7 @@ def bundle_adjust(
     config: BundleConfig = BundleConfig(),
     pose_factors: PoseFactors | None = None,
     shutter: RollingShutter | None = None,
+    probe: ReadoutProbe | None = None,
 ) -> BundleResult:
     """Refine camera poses by windowed bundle adjustment with a depth prior (module docstring).
 
@@ -506,6 +535,7 @@ def bundle_adjust(
             the tracks (:mod:`stages.refine.pose_factors`); a window uses those with both frames inside it.
         shutter: a rolling-shutter colour camera (:mod:`stages.refine.rolling_shutter`), N frames; its readout
             is estimated window by window (each starting from the previous estimate) when it asks for that.
+        probe: stop early (raising :class:`ReadoutNotSeen`) where that readout is too small to matter.
 
     Returns:
         BundleResult; frames that no window could constrain keep their initial pose.
@@ -578,6 +608,7 @@ def bundle_adjust(
         window = _solve_window(
             s, e, held, frame_s[lo:hi], track_s[lo:hi], uv_s[lo:hi], z_s[lo:hi], cam_from_world, intrinsics, config,
             window_factors, None if shutter is None else shutter.window(s, e),
+            _probe_check(probe, shutter, s, e) if s == 0 else None,
         )
         done[s:e] = True
         if window is None:
@@ -615,8 +646,20 @@ def bundle_adjust(
     return result
 
 
+def _probe_check(probe: ReadoutProbe | None, shutter: RollingShutter | None, s: int, e: int,
+                 ) -> tuple[int, Callable[[float], float], float] | None:
+    """The readout probe of window [s, e) for :func:`_levenberg_marquardt`, or None where there is none or the
+    window moves slower (median angular speed) than the whole sequence."""
+    if probe is None or probe.iterations <= 0 or shutter is None or not shutter.estimate:
+        return None
+    speed = np.linalg.norm(shutter.velocity[:, :3], axis=1)
+    if np.median(speed[s:e]) < np.median(speed):
+        return None
+    return probe.iterations, lambda readout: shutter.with_readout(readout).shift_px(probe.focal_px), probe.min_shift_px
+
+
 def _solve_window(s, e, held, frame, track, uv, z, cam_from_world, intrinsics, config: BundleConfig,
-                  factors: PoseFactors | None = None, shutter: RollingShutter | None = None):
+                  factors: PoseFactors | None = None, shutter: RollingShutter | None = None, probe=None):
     """Optimise frames [s, e) (``held`` [e-s] bool frames fixed) on the observations given (all inside
     the window). Returns (cam_from_world [e-s x 4 x 4], free [e-s] bool, used [O] bool, track ids used, initial cost,
     final cost, iterations, readout), or None when nothing in the window can be optimised."""
@@ -650,7 +693,7 @@ def _solve_window(s, e, held, frame, track, uv, z, cam_from_world, intrinsics, c
                              shutter)
     cost0 = problem.cost(problem.x0, config)
     if config.solver == "lm":
-        x, iterations, reason = _levenberg_marquardt(problem, config)
+        x, iterations, reason = _levenberg_marquardt(problem, config, probe)
     else:
         sol = least_squares(
             problem.residuals,

@@ -199,6 +199,9 @@ class RefineConfig:
     # ... and modelled only where that readout moves the top and bottom rows by at least this much at the
     # frames' median angular speed (pixels); below it the plain bundle adjustment is kept, as before
     min_readout_shift_px: float = 0.25
+    # The first window's readout is looked at after this many iterations (0: never): below half of
+    # min_readout_shift_px there, the shutter's bundle adjustment stops and the plain one runs at once
+    readout_probe_iterations: int = 3
 
     def __post_init__(self) -> None:
         if self.method not in ("bundle", "none"):
@@ -207,3 +210,5 @@ class RefineConfig:
             raise ValueError(f"refine check must be 'pixels', 'depth' or 'both', got {self.check!r}")
         if not 0.0 < self.max_readout_s <= 0.2:
             raise ValueError(f"refine max_readout_s must be in (0, 0.2] s, got {self.max_readout_s}")
+        if self.readout_probe_iterations < 0:
+            raise ValueError(f"refine readout_probe_iterations must be >= 0, got {self.readout_probe_iterations}")

@@ -23,7 +23,7 @@ from stages.common.feature_store import FeatureStore
 from stages.common.poses import interpolate_missing
 from stages.common.rgbd import Camera, load_depth
 
-from .bundle import bundle_adjust
+from .bundle import ReadoutNotSeen, ReadoutProbe, bundle_adjust
 from .config import RefineConfig  # defined there (no scipy); re-exported
 from .consistency import pair_residuals
 from .factor_timing import estimate_time_offset, time_aligned
@@ -151,10 +151,17 @@ def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train,
     """The sparse bundle adjustment (with the odometry ``factors`` when given), kept over the synchronized poses
     unless a held-aside error rises by more than ``-min_gain``."""
     before = score(world_from_cam)
-    result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=config.bundle,
-                           pose_factors=factors, shutter=shutter)
+    focal = float(np.median(intrinsics[:, 0]))
+    probe = ReadoutProbe(config.readout_probe_iterations, 0.5 * config.min_readout_shift_px, focal)
+    try:
+        result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=config.bundle,
+                               pose_factors=factors, shutter=shutter, probe=probe)
+    except ReadoutNotSeen as seen:  # no shutter to see: the plain bundle adjustment, as below
+        log.info("rolling shutter: %s at the median angular speed; not modelled", seen)
+        result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=config.bundle,
+                               pose_factors=factors)
     if result.readout_s is not None:
-        shift = shutter.with_readout(result.readout_s).shift_px(float(np.median(intrinsics[:, 0])))
+        shift = shutter.with_readout(result.readout_s).shift_px(focal)
         if shift < config.min_readout_shift_px:  # too small to matter: the plain bundle adjustment, as before
             log.info("rolling shutter: readout %.1f ms moves the rows by %.2f px at the median angular speed; "
                      "not modelled", 1000 * result.readout_s, shift)

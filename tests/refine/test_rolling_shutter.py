@@ -172,3 +172,44 @@ def test_the_refine_stage_models_the_shutter_only_with_the_lm_solver() -> None:
     scipy_config = RefineConfig(bundle=dataclasses.replace(RefineConfig().bundle, solver="scipy"))
     assert rolling_shutter(poses, np.arange(4) / FPS, k, None, scipy_config) is None
     assert rolling_shutter(poses, np.arange(4) / FPS, k, None, RefineConfig(rolling_shutter=False)) is None
+
+
+def _probe_adjust(scene: Scene, initial: np.ndarray, shutter: RollingShutter, probe):  # noqa: ANN001, ANN202
+    config = BundleConfig(window=40, overlap=10, pixel_sigma=0.3, loss="cauchy", loss_scale=1.0, max_iterations=15)
+    return bundle_adjust(initial, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, config=config,
+                         shutter=shutter, probe=probe)
+
+
+def test_the_readout_probe_stops_a_global_shutter_early_and_leaves_a_rolling_one_alone() -> None:
+    from stages.refine.bundle import ReadoutNotSeen, ReadoutProbe
+
+    n = 40
+    probe = ReadoutProbe(iterations=3, min_shift_px=0.125, focal_px=float(INTRINSICS[0]))
+    still = rolling_shutter_scene(n, 0.0, seed=2)
+    initial = perturb(still.world_from_cam, seed=3, deg=(0.2, 0.4), cm=(0.5, 1.0))
+    with pytest.raises(ReadoutNotSeen) as seen:
+        _probe_adjust(still, initial, _shutter(initial, n), probe)
+    assert seen.value.iterations == 3 and seen.value.shift_px < 0.125
+    rolling = rolling_shutter_scene(n, 0.03)
+    initial = perturb(rolling.world_from_cam, seed=1, deg=(0.2, 0.4), cm=(0.5, 1.0))
+    probed = _probe_adjust(rolling, initial, _shutter(initial, n), probe)
+    unprobed = _probe_adjust(rolling, initial, _shutter(initial, n), None)
+    assert probed.readout_s == unprobed.readout_s and np.array_equal(probed.world_from_cam, unprobed.world_from_cam)
+
+
+def test_the_readout_probe_skips_a_first_window_slower_than_the_sequence() -> None:
+    from stages.refine.bundle import ReadoutProbe, _probe_check
+
+    velocity = np.zeros((10, 6))
+    velocity[:, 0] = [0.1] * 5 + [1.0] * 5  # a slow start
+    shutter = RollingShutter(velocity, np.full(10, HEIGHT - 1.0))
+    probe = ReadoutProbe(3, 0.125, float(INTRINSICS[0]))
+    assert _probe_check(probe, shutter, 0, 5) is None
+    iterations, shift, least = _probe_check(probe, shutter, 0, 10)
+    assert iterations == 3 and least == 0.125
+    assert shift(0.02) == pytest.approx(shutter.with_readout(0.02).shift_px(float(INTRINSICS[0])))
+    assert _probe_check(ReadoutProbe(0, 0.125, 500.0), shutter, 0, 10) is None
+    with pytest.raises(ValueError, match="readout_probe_iterations"):
+        from stages.refine.config import RefineConfig
+
+        RefineConfig(readout_probe_iterations=-1)
