@@ -80,9 +80,10 @@ DEPTH_CLAMP_M = 1e-3  # projections clamp z here during iterations so a step can
 @dataclass(frozen=True)
 class ReadoutProbe:
     """Stop estimating a rolling shutter early when it is not there: after ``iterations`` iterations of the
-    first window, a readout that moves the rows by less than ``min_shift_px`` (at ``focal_px``, the sequence's
-    median angular speed: :meth:`RollingShutter.shift_px`) raises :class:`ReadoutNotSeen`. Used only where the
-    first window moves at least as fast as the whole sequence (so it shows a shutter the sequence has)."""
+    first window that moves at least as fast as the whole sequence (median angular speed: it shows a shutter
+    the sequence has), a readout that moves the rows by less than ``min_shift_px`` (at ``focal_px``, the
+    sequence's median angular speed: :meth:`RollingShutter.shift_px`) raises :class:`ReadoutNotSeen`. Windows
+    before it run in full; the probe looks once."""
 
     iterations: int
     min_shift_px: float
@@ -593,12 +594,16 @@ def bundle_adjust(
     used_tracks = np.zeros(max(tracks.num_tracks, 1), dtype=bool)
     initial_cost = final_cost = 0.0
     num_windows = total_iterations = 0
+    probed = False
     for s in starts:
         e = min(s + config.window, n)
         lo, hi = np.searchsorted(frame_s, [s, e])
         held = done[s:e] | fixed_mask[s:e]
         if not held.any():
             held[0] = True
+        # the probe looks at the first window that moves at least as fast as the whole sequence, once
+        probe_check = None if probed else _probe_check(probe, shutter, s, e)
+        probed |= probe_check is not None
         window_factors = None
         if pose_factors is not None and len(pose_factors):
             inside = (pose_factors.a >= s) & (pose_factors.a < e) & (pose_factors.b >= s) & (pose_factors.b < e)
@@ -608,7 +613,7 @@ def bundle_adjust(
         window = _solve_window(
             s, e, held, frame_s[lo:hi], track_s[lo:hi], uv_s[lo:hi], z_s[lo:hi], cam_from_world, intrinsics, config,
             window_factors, None if shutter is None else shutter.window(s, e),
-            _probe_check(probe, shutter, s, e) if s == 0 else None,
+            probe_check,
         )
         done[s:e] = True
         if window is None:

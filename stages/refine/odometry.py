@@ -40,9 +40,9 @@ misregistered against colour, a depth scale): there the tracks' terms must carry
 
 Cost: images wider than ``max_width`` are aligned as block means (640 x 480 as 320 x 240: 4x less work; on the
 TUM sample the bundle with either gave the same ATE, 1.81 vs 1.82 cm). Pairs are aligned in batches on the
-unit's CPU budget (:func:`stages.common.cpus.cpu_budget`) of threads: Open3D releases the GIL. Its results
-are rounded through float32 (:func:`_rounded`), because its OpenMP reductions change their last bits from
-run to run.
+unit's CPU budget (:func:`stages.common.cpus.cpu_budget`) of threads: Open3D releases the GIL. Each batch is
+aligned with every term in turn, from frames read once for all of them. Its results are rounded through
+float32 (:func:`_rounded`), because its OpenMP reductions change their last bits from run to run.
 """
 
 from __future__ import annotations
