@@ -63,10 +63,10 @@ from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.spatial.transform import Rotation
 
-from .config import LOSSES, SOLVERS, BundleConfig  # defined there so that reading them imports no scipy; re-exported
-from .pose_factors import PoseFactors, adjoint, left_errors, whitening
 from stages.common.poses import invert_rigid as _invert
 
+from .config import LOSSES, SOLVERS, BundleConfig  # defined there so that reading them imports no scipy; re-exported
+from .pose_factors import PoseFactors, adjoint, left_errors, whitening
 from .rolling_shutter import RollingShutter, body_velocity, motion_during_readout, row_phase, shutter_points
 from .schur import PointSchur, sum_blocks
 from .tracks import Tracks
@@ -452,8 +452,10 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig,
         if problem.shutter is not None and problem.shutter.timestamps is not None:
             problem.update_velocity(x)
             cost = problem.cost(x, config)
-        if probe is not None and it == probe[0] and probe[1](problem.readout) < probe[2]:
-            raise ReadoutNotSeen(problem.readout, it, probe[1](problem.readout))
+        if probe is not None and it == probe[0]:
+            shift = probe[1](problem.readout)
+            if shift < probe[2]:
+                raise ReadoutNotSeen(problem.readout, it, shift)
         if decrease < config.function_tolerance * cost:
             reason = "function_tolerance"
             break

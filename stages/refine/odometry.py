@@ -278,19 +278,24 @@ def _odometry_terms(frames: list[dict[str, Any]], world_from_cam: np.ndarray, re
 
     kept: dict[str, tuple[list, list, list, list]] = {t: ([], [], [], []) for t in terms}
     refused = {t: {"failed": 0, "overlap": 0, "moved": 0} for t in terms}
-    seconds = dict.fromkeys(terms, 0.0)
+    seconds, reading = dict.fromkeys(terms, 0.0), 0.0  # aligning with each term, reading the frames
     threads = o3d.utility.get_max_threads()
     try:
         with ThreadPoolExecutor(max_workers=workers) as pool:
             for lo in range(0, len(pairs), batch):
                 chunk = pairs[lo : lo + batch]
+                began = time.perf_counter()
                 images.load(np.unique(chunk), pool)
+                reading += time.perf_counter() - began
                 for f in np.unique(chunk):
                     camera = images.camera(int(f))
+                    if (terms[0], camera) in intrinsic:
+                        continue
                     w, h, fx, fy, cx, cy = decimated_intrinsics(camera, decimation(camera.width, config.max_width))
-                    intrinsic.setdefault(("point_to_plane", camera), o3d.core.Tensor(
-                        np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])))
-                    intrinsic.setdefault(("hybrid", camera), o3d.camera.PinholeCameraIntrinsic(w, h, fx, fy, cx, cy))
+                    for term in terms:
+                        intrinsic[term, camera] = (
+                            o3d.core.Tensor(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]))
+                            if term == "point_to_plane" else o3d.camera.PinholeCameraIntrinsic(w, h, fx, fy, cx, cy))
                 for term in terms:
                     # the point-to-plane sums' order follows Open3D's own threads: with one each, runs are equal
                     o3d.utility.set_max_threads(1 if term == "point_to_plane" else threads)
@@ -314,7 +319,7 @@ def _odometry_terms(frames: list[dict[str, Any]], world_from_cam: np.ndarray, re
                  "fixed" if factors.noise_m is None else f"{factors.noise_m * 1000:.2f} mm", seconds[term])
         out[term] = factors
     log.info("dense odometry: %s in %.1f s (reading the frames %.1f s)", " and ".join(terms),
-             time.perf_counter() - start, time.perf_counter() - start - sum(seconds.values()))
+             time.perf_counter() - start, reading)
     return out
 
 

@@ -156,20 +156,21 @@ def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train,
     try:
         result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=config.bundle,
                                pose_factors=factors, shutter=shutter, probe=probe)
-    except ReadoutNotSeen as seen:  # no shutter to see: the plain bundle adjustment, as below
+    except ReadoutNotSeen as seen:  # the probe saw no shutter
         log.info("rolling shutter: %s at the median angular speed; not modelled", seen)
-        result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=config.bundle,
-                               pose_factors=factors)
-    if result.readout_s is not None:
+        result = None
+    if result is not None and result.readout_s is not None:
         shift = shutter.with_readout(result.readout_s).shift_px(focal)
-        if shift < config.min_readout_shift_px:  # too small to matter: the plain bundle adjustment, as before
+        if shift < config.min_readout_shift_px:
             log.info("rolling shutter: readout %.1f ms moves the rows by %.2f px at the median angular speed; "
                      "not modelled", 1000 * result.readout_s, shift)
-            result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed,
-                                   config=config.bundle, pose_factors=factors)
+            result = None
         else:
             log.info("rolling shutter: readout %.1f ms (rows moved by %.2f px at the median angular speed)",
                      1000 * result.readout_s, shift)
+    if result is None:  # a shutter too small to matter: the plain bundle adjustment, as before
+        result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=config.bundle,
+                               pose_factors=factors)
     refined = result.world_from_cam
     if not np.isfinite(refined[registered]).all():
         log.warning("bundle adjustment produced non-finite poses; kept the synchronized ones")
