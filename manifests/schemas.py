@@ -35,6 +35,12 @@ SEQUENCES = pa.schema(
         pa.field("has_ground_truth", pa.bool_(), nullable=False),
         pa.field("status", pa.string(), nullable=False),  # "ok" or "failed"
         pa.field("error", pa.string()),  # why it failed, naming the file; null when ok
+        # The colour-to-depth offset estimated from the frames' edges (null when not estimated), in m and deg,
+        # and whether it was applied to the depth, and why (stages.ingest.depth_calibration).
+        pa.field("depth_offset_estimate", MATRIX4),
+        pa.field("depth_offset_m", pa.float64()),
+        pa.field("depth_offset_deg", pa.float64()),
+        pa.field("depth_registration", pa.string()),
     ]
 )
 
@@ -61,10 +67,14 @@ FRAMES = pa.schema(
     pa.field("p1", pa.float64()),
     pa.field("p2", pa.float64()),
     pa.field("k3", pa.float64()),
+    # The colour_from_depth offset the depth is re-registered with when it is read (stages.common.rgbd.load_depth):
+    # estimated by ingest (stages.ingest.depth_calibration); null when the depth is used as stored.
+    pa.field("colour_from_depth", MATRIX4),
     ]
 )
 
 DISTORTION_FIELDS = ("k1", "k2", "p1", "p2", "k3")
+DEPTH_OFFSET_COLUMNS = ("depth_offset_estimate", "depth_offset_m", "depth_offset_deg", "depth_registration")
 
 POSES = pa.schema(
     [
@@ -226,7 +236,9 @@ ADDED_COLUMNS: dict[str, frozenset[str]] = {
                           # keypoint fine-tuning's held-aside check
                           "adapt_holdout_pairs", "adapt_inliers_rootsift", "adapt_inliers_adapted",
                           "adapt_residual_rootsift_m", "adapt_residual_adapted_m"}),
-    "evaluations": frozenset({"clock_offset_s", "rot_err_mean_at_clock_offset_deg"})}
+    "evaluations": frozenset({"clock_offset_s", "rot_err_mean_at_clock_offset_deg"}),
+    "frames": frozenset({"colour_from_depth"}),
+    "sequences": frozenset(DEPTH_OFFSET_COLUMNS)}
 
 #: Every manifest kind by name. Later stages register theirs with :func:`register_schema`.
 SCHEMAS: dict[str, pa.Schema] = {

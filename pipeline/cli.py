@@ -103,7 +103,7 @@ BaseUrlOpt = Annotated[Optional[str], typer.Option("--base-url", help="ETH3D SLA
 FormatOpt = Annotated[ExportFormat, typer.Option("--format", "-f", help="Export format.")]
 SourceOpt = Annotated[Source, typer.Option("--source", help="Estimated poses of this run, or the dataset's ground truth.")]
 BackendOpt = Annotated[Optional[Backend], typer.Option("--backend", help="Feature backend of the estimator (default: the run's saved setting, else rootsift).")]
-SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override an estimator setting, e.g. --set match.candidates.window=6 --set refine.method=none (saved with the run).")]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override an estimator setting, e.g. --set match.candidates.window=6 --set refine.method=none, or an ingest one, e.g. --set ingest.depth_calibration.mode=auto (saved with the run).")]
 CheckpointOpt = Annotated[Optional[str], typer.Option("--checkpoint", help="Backbone checkpoint for --backend syncmatch (default: the shipped checkpoints/syncmatch_synth_v1.pt; 'random' for a seeded random initialisation).")]
 PosesOpt = Annotated[Optional[str], typer.Option("--poses", help="Poses label '<method>-pass<k>' (default: the newest in the run).")]
 ExecutorOpt = Annotated[ExecutorKind, typer.Option("--executor", help="Where units run: 'local' (this machine; see --jobs) or 'ray' (a Ray cluster, or a local Ray instance; needs pip install syncpose[ray]).")]
@@ -441,7 +441,8 @@ def _apply_estimator_options(config: RunConfig, backend: Backend | None, checkpo
                              settings: list[str] | None = None) -> None:
     for item in settings or []:
         try:
-            apply_setting(config.estimate, item)
+            # ingest.* reaches the ingest settings (e.g. ingest.depth_calibration.mode=auto); all else the estimator's
+            apply_setting(config if item.startswith("ingest.") else config.estimate, item)
         except ValueError as exc:
             raise _fail(f"--set {item}: {exc}") from exc
     if backend is not None:

@@ -8,6 +8,7 @@ sequence's estimator runtime, which the TUM export writes as ETH3D's ``_runtime.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -298,7 +299,8 @@ class RefineStep(EstimatorStep):
             quality_row = {"sequence": sequence, "method": self.conf.features.backend, "pass": self.pass_,
                            **{k: stats.get(k) for k in QUALITY_FROM_SYNC}, "depth_agreement": stats["depth_agreement"],
                            "refinement": outcome.kept, "refinement_gain": outcome.gain,
-                           "poses_from_pass": self.pass_, "runtime_s": runtime, **calibration_columns(outcome),
+                           "poses_from_pass": self.pass_, "runtime_s": runtime,
+                           **calibration_columns(outcome, frame_rows[0].get("colour_from_depth") if frame_rows else None),
                            **quality}
             choice_note = ""
             earlier = read_manifest(layout.poses(previous, sequence), "poses") if previous is not None else None
@@ -351,14 +353,22 @@ class RefineStep(EstimatorStep):
         return label if all(p.exists() for p in paths) else None
 
 
-def calibration_columns(outcome: RefineOutcome) -> dict[str, Any]:
+def calibration_columns(outcome: RefineOutcome, registration: list[float] | None = None) -> dict[str, Any]:
     """The quality manifest's self-calibration block: the joint refinement's estimate (null when it did not
     run), the rolling-shutter readout of the kept bundle adjustment (null when none was kept) and why the kept
-    refinement won."""
+    refinement won. ``registration``: the frames' ``colour_from_depth`` (row-major 16) that ingest re-registered
+    the depth with; the recorded offset is then the joint's (relative to the re-registered depth) after it."""
+    from stages.refine.joint import Calibration
+
     calib = outcome.calibration
     columns: dict[str, Any] = {"refinement_reason": outcome.reason, "calib_readout_s": outcome.readout_s}
-    if calib is None:
+    if calib is None and registration is None:
         return columns
+    if calib is None:
+        calib = Calibration()
+    if registration is not None:
+        calib = dataclasses.replace(calib, colour_from_depth=np.asarray(calib.colour_from_depth)
+                                    @ np.asarray(registration, dtype=np.float64).reshape(4, 4))
     columns.update(calib_offset_m=calib.offset_m(), calib_offset_deg=calib.offset_deg(),
                    calib_colour_from_depth=[float(v) for v in np.asarray(calib.colour_from_depth).ravel()],
                    calib_depth_scale=calib.depth_scale, calib_time_offset_s=calib.time_offset_s)

@@ -10,6 +10,7 @@ from pathlib import Path
 from manifests import read_manifest, to_table, write_manifest
 from stages.common import InputError
 from stages.ingest import SequenceRef, discover_sequences, download_eth3d, failed_sequence_row, ingest_sequence
+from stages.ingest.depth_calibration import with_depth_calibration
 
 from ..context import RunContext
 from ..fingerprint import files_fingerprint, fingerprint, to_plain
@@ -106,8 +107,9 @@ class IngestStep(Stage):
             if planning_error is not None:
                 raise InputError(ref.path, planning_error)
             result = ingest_sequence(ref, conf.preset.reader_kind, conf.ingest)
-            frames_path = write_manifest("frames", result.frames, layout.frames(ref.name), {"fingerprint": fp})
-            row_path = write_manifest("sequences", [result.sequence], layout.sequence_row(ref.name), {"fingerprint": fp})
+            frames, row = with_depth_calibration(result.frames, result.sequence, conf.ingest.depth_calibration)
+            frames_path = write_manifest("frames", frames, layout.frames(ref.name), {"fingerprint": fp})
+            row_path = write_manifest("sequences", [row], layout.sequence_row(ref.name), {"fingerprint": fp})
             return UnitResult([frames_path, row_path], f"{result.frames.num_rows} frames")
 
         def on_failure(error: str) -> None:

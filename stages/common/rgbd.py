@@ -16,6 +16,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from .depth_registration import register_depth
 from .errors import InputError
 
 DISTORTION_KEYS = ("k1", "k2", "p1", "p2", "k3")
@@ -99,11 +100,16 @@ def load_colour(row: dict[str, Any]) -> np.ndarray:
 
 
 def load_depth(row: dict[str, Any]) -> np.ndarray:
-    """The frame's depth map in metres [H x W] float32 (0 = invalid)."""
+    """The frame's depth map in metres [H x W] float32 (0 = invalid), re-registered to the colour camera where
+    ingest estimated and applied a colour-to-depth offset (the row's ``colour_from_depth``)."""
     raw = _read(row["depth_path"], cv2.IMREAD_UNCHANGED, "depth")
     if raw.ndim != 2:
         raise InputError(row["depth_path"], f"depth image must have one channel, got shape {raw.shape}")
-    return raw.astype(np.float32) / np.float32(row["depth_scale"])
+    depth = raw.astype(np.float32) / np.float32(row["depth_scale"])
+    offset = row.get("colour_from_depth")
+    if offset is not None:
+        depth = register_depth(depth, Camera.from_row(row).matrix, np.asarray(offset, dtype=np.float64).reshape(4, 4))
+    return depth
 
 
 def depth_grid(depth: np.ndarray, samples: int) -> tuple[np.ndarray, np.ndarray]:

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from manifests import DISTORTION_FIELDS, matrices_to_column, to_table
+from manifests.schemas import DEPTH_OFFSET_COLUMNS
 from stages.common import InputError, interpolate_trajectory, read_tum_trajectory
 from stages.common.progress import track
 
@@ -254,6 +255,7 @@ def ingest_sequence(ref: SequenceRef, dataset: str, conf: IngestConfig | None = 
         "has_ground_truth": has_gt,
         "status": "ok",
         "error": None,
+        **dict.fromkeys(DEPTH_OFFSET_COLUMNS),  # filled by the depth offset estimate (depth_calibration)
     }
     covered = sum(v is not None for v in gt)
     logger.info(
@@ -281,4 +283,5 @@ def failed_sequence_row(ref: SequenceRef, dataset: str, error: str) -> dict[str,
         "has_ground_truth": (folder / "groundtruth.txt").is_file(),
         "status": "failed",
         "error": str(error),
+        **dict.fromkeys(DEPTH_OFFSET_COLUMNS),
     }

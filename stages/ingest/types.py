@@ -8,6 +8,8 @@ from typing import Any, Literal
 
 import pyarrow as pa
 
+from .depth_calibration import DepthCalibrationConfig
+
 #: Dataset kinds ingest understands. ``eth3d``, ``folder`` (a user's own data) and ``demo`` (the
 #: synthetic renderer) use the ETH3D-layout reader; ``tum`` uses the TUM RGB-D reader.
 DATASET_KINDS = ("eth3d", "folder", "demo", "tum")
@@ -40,6 +42,8 @@ class IngestConfig:
         verify_images: ``"header"`` reads PNG headers only (fast; other formats are decoded),
             ``"decode"`` decodes every image with OpenCV, ``"none"`` checks only that files exist
             (sizes then come from the first frame, decoded).
+        depth_calibration: the colour-to-depth offset estimated from each sequence's edges, and applied to
+            its depth where clear (:mod:`stages.ingest.depth_calibration`).
         intrinsics: explicit ``(fx, fy, cx, cy)`` (ETH3D pixel convention) overriding calibration.txt
             and the TUM camera table; never a silent default.
     """
@@ -49,6 +53,7 @@ class IngestConfig:
     gt_max_gap: float = 1.0 / 75.0
     verify_images: str = "header"
     intrinsics: tuple[float, float, float, float] | None = None
+    depth_calibration: DepthCalibrationConfig = field(default_factory=DepthCalibrationConfig)
 
     def __post_init__(self) -> None:
         if self.verify_images not in ("header", "decode", "none"):
