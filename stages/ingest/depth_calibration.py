@@ -259,7 +259,11 @@ def with_depth_calibration(frames: pa.Table, sequence: dict[str, Any], config: D
     """Estimate one sequence's offset and record it: the frames table (pyarrow) gains ``colour_from_depth``
     where it is applied, the sequences row ``depth_offset_*`` and ``depth_registration`` (why)."""
 
-    calib = calibrate_sequence(frames.to_pylist(), config)
+    try:
+        calib = calibrate_sequence(frames.to_pylist(), config)
+    except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:  # an optional estimate: never fail ingest
+        log.warning("%s: depth offset not estimated: %s", sequence["name"], exc)
+        calib = DepthCalibration(reason=f"not estimated: {exc}")
     sequence = dict(sequence)
     if calib is None:
         return frames, sequence

@@ -150,3 +150,16 @@ def test_the_quality_offset_is_the_joint_one_after_the_registration() -> None:
     alone = calibration_columns(dataclasses.replace(outcome, calibration=None), list(registration.ravel()))
     np.testing.assert_allclose(alone["calib_offset_m"], np.linalg.norm(registration[:3, 3]))
     assert "calib_offset_m" not in calibration_columns(dataclasses.replace(outcome, calibration=None))
+
+
+def test_a_failing_estimate_does_not_fail_ingest(misregistered: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import stages.ingest.depth_calibration as module
+
+    def broken(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        raise ValueError("x0 is infeasible")
+
+    monkeypatch.setattr(module, "estimate_offset", broken)
+    frames = _frames(misregistered)
+    out, recorded = with_depth_calibration(frames, {"name": "x"}, DepthCalibrationConfig(mode="auto"))
+    assert recorded["depth_registration"] == "not estimated: x0 is infeasible"
+    assert recorded["depth_offset_estimate"] is None and out.equals(frames)
