@@ -273,8 +273,11 @@ def with_depth_calibration(frames: pa.Table, sequence: dict[str, Any], config: D
                     depth_offset_m=calib.offset_m() if estimated else None,
                     depth_offset_deg=calib.offset_deg() if estimated else None,
                     depth_registration=calib.reason)
-    log.info("%s: depth offset estimate %s%s", sequence["name"],
-             f"{1000 * calib.offset_m():.1f} mm / {calib.offset_deg():.2f} deg, " if estimated else "", calib.reason)
+    if estimated:
+        log.info("%s: depth offset estimate %.1f mm / %.2f deg, %s", sequence["name"], 1000 * calib.offset_m(),
+                 calib.offset_deg(), calib.reason)
+    else:
+        log.info("%s: depth offset %s", sequence["name"], calib.reason)
     if calib.applied:
         column = pa.array([matrix] * frames.num_rows, type=MATRIX4)
         index = frames.schema.get_field_index("colour_from_depth")
