@@ -18,6 +18,17 @@ BACK_PROJECTION_TOLERANCE_PX = 0.75  # a found surface point must land this clos
 SMOOTH_PATCH_RELATIVE = 0.03  # bilinear only where the 2 x 2 patch spans less than this share (+ 5 mm)
 
 
+def lift(k: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Pixel positions x, y [K] with z-depths [K] -> camera-frame points [K x 3] (pinhole k: [3 x 3])."""
+    return np.stack([(x - k[0, 2]) / k[0, 0] * z, (y - k[1, 2]) / k[1, 1] * z, z], axis=1)
+
+
+def project(k: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points [K x 3] -> pixel positions (x [K], y [K]) (pinhole k: [3 x 3]; z floored at 1e-6)."""
+    z = np.maximum(points[:, 2], 1e-6)
+    return k[0, 0] * points[:, 0] / z + k[0, 2], k[1, 1] * points[:, 1] / z + k[1, 2]
+
+
 def _forward_splat(depth: np.ndarray, k: np.ndarray, colour_from_depth: np.ndarray) -> np.ndarray:
     """Each valid depth pixel moved to the colour pixel nearest to where it lands, the nearest depth winning.
 
@@ -25,13 +36,11 @@ def _forward_splat(depth: np.ndarray, k: np.ndarray, colour_from_depth: np.ndarr
     """
     h, w = depth.shape
     v, u = np.nonzero(depth > 0)
-    z = depth[v, u].astype(np.float64)
-    points = np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z], axis=1)
+    points = lift(k, u, v, depth[v, u].astype(np.float64))
     moved = points @ colour_from_depth[:3, :3].T + colour_from_depth[:3, 3]
-    front = moved[:, 2] > 1e-3
-    moved = moved[front]
-    cols = np.rint(k[0, 0] * moved[:, 0] / moved[:, 2] + k[0, 2]).astype(np.int64)
-    rows = np.rint(k[1, 1] * moved[:, 1] / moved[:, 2] + k[1, 2]).astype(np.int64)
+    moved = moved[moved[:, 2] > 1e-3]
+    x, y = project(k, moved)
+    cols, rows = np.rint(x).astype(np.int64), np.rint(y).astype(np.int64)
     inside = (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
     index, zc = rows[inside] * w + cols[inside], moved[inside, 2]
     order = np.lexsort((zc, index))  # by pixel, nearest first
@@ -79,21 +88,19 @@ def register_depth(depth: np.ndarray, k: np.ndarray, colour_from_depth: np.ndarr
     start = np.where(start > 0, start, grown)
     v, u = np.nonzero(start > 0)
     z = start[v, u]
-    ray = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones(len(u))], axis=1)
+    ray = lift(k, u, v, np.ones(len(u)))
     depth_from_colour = np.linalg.inv(colour_from_depth)
     found = np.zeros(len(u), dtype=bool)
     surface = np.zeros((len(u), 3))
     for _ in range(REGISTRATION_ITERATIONS):
         in_depth = (ray * z[:, None]) @ depth_from_colour[:3, :3].T + depth_from_colour[:3, 3]
-        zd = np.maximum(in_depth[:, 2], 1e-6)
-        xd, yd = k[0, 0] * in_depth[:, 0] / zd + k[0, 2], k[1, 1] * in_depth[:, 1] / zd + k[1, 2]
+        xd, yd = project(k, in_depth)
         measured = _sample(depth, xd, yd)
         found = measured > 0
-        seen = np.stack([(xd - k[0, 2]) / k[0, 0] * measured, (yd - k[1, 2]) / k[1, 1] * measured, measured], axis=1)
-        surface = seen @ colour_from_depth[:3, :3].T + colour_from_depth[:3, 3]
+        surface = lift(k, xd, yd, measured) @ colour_from_depth[:3, :3].T + colour_from_depth[:3, 3]
         z = np.where(found, surface[:, 2], z)
-    zc = np.maximum(surface[:, 2], 1e-6)
-    back = np.hypot(k[0, 0] * surface[:, 0] / zc + k[0, 2] - u, k[1, 1] * surface[:, 1] / zc + k[1, 2] - v)
+    x, y = project(k, surface)
+    back = np.hypot(x - u, y - v)
     good = found & (surface[:, 2] > 1e-3) & (back < BACK_PROJECTION_TOLERANCE_PX)
     out = np.zeros((h, w), dtype=np.float32)
     out[v[good], u[good]] = surface[good, 2]

@@ -39,8 +39,10 @@ import pyarrow as pa
 
 from manifests.schemas import MATRIX4
 
+from stages.common.depth_registration import lift, project
 from stages.common.errors import InputError
 from stages.common.rgbd import Camera, load_depth, load_grey
+from stages.evaluate.metrics import rotation_angle
 
 log = logging.getLogger("syncpose.ingest")
 
@@ -105,8 +107,7 @@ class DepthCalibration:
         return float(np.linalg.norm(self.colour_from_depth[:3, 3]))
 
     def offset_deg(self) -> float:
-        cos = np.clip((np.trace(self.colour_from_depth[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-        return float(np.degrees(np.arccos(cos)))
+        return float(np.degrees(rotation_angle(self.colour_from_depth[None, :3, :3])[0]))
 
 
 def depth_outline_points(depth: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -125,9 +126,7 @@ def depth_outline_points(depth: np.ndarray, k: np.ndarray) -> np.ndarray:
             far_valid = np.roll(valid, (-step * dy, -step * dx), axis=(0, 1))
             edge = valid & inner & far_valid & open_gap & (far > depth * (1 + EDGE_RELATIVE_JUMP) + EDGE_MIN_JUMP_M)
             rows, cols = np.nonzero(edge)
-            z = depth[rows, cols].astype(np.float64)
-            x, y = cols + 0.5 * step * dx, rows + 0.5 * step * dy
-            out.append(np.stack([(x - k[0, 2]) / k[0, 0] * z, (y - k[1, 2]) / k[1, 1] * z, z], axis=1))
+            out.append(lift(k, cols + 0.5 * step * dx, rows + 0.5 * step * dy, depth[rows, cols].astype(np.float64)))
             open_gap &= ~far_valid
     return np.concatenate(out) if out else np.zeros((0, 3))
 
@@ -158,9 +157,8 @@ def _transform(params: np.ndarray) -> np.ndarray:
 
 
 def _project(points: np.ndarray, k: np.ndarray, transform: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    moved = points @ transform[:3, :3].T + transform[:3, 3]
-    z = np.maximum(moved[:, 2], 1e-6)
-    return k[0, 0] * moved[:, 0] / z + k[0, 2], k[1, 1] * moved[:, 1] / z + k[1, 2]
+    """Depth-camera points [P x 3] moved by ``transform`` [4 x 4] into the colour camera -> pixel (x, y)."""
+    return project(k, points @ transform[:3, :3].T + transform[:3, 3])
 
 
 def estimate_offset(views: list[tuple[np.ndarray, np.ndarray]], k: np.ndarray, step: int,
