@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,6 +32,7 @@ import torch
 from scipy.spatial import cKDTree
 
 import syncmatch
+from stages.common.cpus import cpu_budget
 from stages.common.feature_store import FeatureStore
 from stages.common.progress import track
 from stages.common.registration import PairRegistration, RegistrationConfig
@@ -289,34 +291,49 @@ def geometric_candidates(regs: list[PairRegistration], config: GeometricConfig) 
 
 def second_chance(regs: list[PairRegistration], frames: list[dict[str, Any]], store: FeatureStore,
                   registration: RegistrationConfig, config: GeometricConfig, seed: int = 0) -> dict[str, int]:
-    """Try the chosen rejected pairs from geometry, replacing those it accepts in ``regs``; returns counts."""
-    todo = geometric_candidates(regs, config) if config.enabled else []
+    """Try the chosen rejected pairs from geometry, replacing those it accepts in ``regs``; returns counts.
+
+    The pairs are registered one after the other in frame order (they share one seeded generator); the clouds
+    a block of them needs are made beforehand on the unit's CPU budget of threads (numpy's eigen-solver and
+    SciPy's tree queries release the GIL), and dropped once no later pair needs them."""
+    todo = sorted(geometric_candidates(regs, config) if config.enabled else [], key=lambda k: (regs[k].i, regs[k].j))
     clouds: dict[int, Cloud | None] = {}
 
-    def cloud(f: int) -> Cloud | None:
-        if f not in clouds:
-            if len(clouds) > 8:  # frames come in time order: keep the recent ones only
-                clouds.pop(min(clouds))
-            clouds[f] = make_cloud(load_depth(frames[f]), Camera.from_row(frames[f]), config)
-        return clouds[f]
+    def make(f: int) -> Cloud | None:
+        return make_cloud(load_depth(frames[f]), Camera.from_row(frames[f]), config)
 
     rng = np.random.default_rng(seed)
     accepted = 0
-    for k in track(sorted(todo, key=lambda k: (regs[k].i, regs[k].j)), "geometric second chance"):
-        reg = regs[k]
-        ci, cj = cloud(reg.i), cloud(reg.j)
-        if ci is None or cj is None:
-            continue
-        pts_i = pts_j = np.zeros((0, 3))
-        if store.counts[reg.i] and store.counts[reg.j]:
-            desc = [torch.from_numpy(np.array(store.frame_descriptors(f), dtype=np.float32)) for f in (reg.i, reg.j)]
-            m = syncmatch.match_ragged([desc[0]], [desc[1]], None, None, registration.matching(0.0))
-            n = int(m.counts[0])
-            pts_i = np.asarray(store.frame_points(reg.i), dtype=np.float64)[m.idx_a[0, :n].numpy()]
-            pts_j = np.asarray(store.frame_points(reg.j), dtype=np.float64)[m.idx_b[0, :n].numpy()]
-        new, _ = register_geometric(ci, cj, reg, pts_i, pts_j, registration, config, rng)
-        regs[k] = new
-        accepted += new.accepted
+    block = 8  # pairs whose clouds are made together
+    last_use = {f: n for n, k in enumerate(todo) for f in (regs[k].i, regs[k].j)}  # the last pair needing it
+    workers = cpu_budget()
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for start in track(range(0, len(todo), block), "geometric second chance"):
+            chunk = todo[start : start + block]
+            needed = sorted({f for k in chunk for f in (regs[k].i, regs[k].j)} - set(clouds))
+            clouds.update(zip(needed, pool.map(make, needed)))
+            for k in chunk:
+                _second_chance_pair(k, regs, clouds, store, registration, config, rng)
+                accepted += regs[k].accepted
+            for f in [f for f in clouds if last_use[f] < start + block]:
+                del clouds[f]
     if todo:
         log.info("geometric second chance: %d of %d rejected close pairs accepted", accepted, len(todo))
     return {"geometric_tried": len(todo), "geometric_accepted": accepted}
+
+
+def _second_chance_pair(k: int, regs: list[PairRegistration], clouds: dict[int, Cloud | None], store: FeatureStore,
+                        registration: RegistrationConfig, config: GeometricConfig, rng: np.random.Generator) -> None:
+    """Register pair ``regs[k]`` from its frames' clouds and the appearance matches, replacing its record."""
+    reg = regs[k]
+    ci, cj = clouds[reg.i], clouds[reg.j]
+    if ci is None or cj is None:
+        return
+    pts_i = pts_j = np.zeros((0, 3))
+    if store.counts[reg.i] and store.counts[reg.j]:
+        desc = [torch.from_numpy(np.array(store.frame_descriptors(f), dtype=np.float32)) for f in (reg.i, reg.j)]
+        m = syncmatch.match_ragged([desc[0]], [desc[1]], None, None, registration.matching(0.0))
+        n = int(m.counts[0])
+        pts_i = np.asarray(store.frame_points(reg.i), dtype=np.float64)[m.idx_a[0, :n].numpy()]
+        pts_j = np.asarray(store.frame_points(reg.j), dtype=np.float64)[m.idx_b[0, :n].numpy()]
+    regs[k], _ = register_geometric(ci, cj, reg, pts_i, pts_j, registration, config, rng)

@@ -98,7 +98,7 @@ def test_an_alignment_the_appearance_matches_contradict_is_refused(easy_frames: 
     assert not reg.accepted and "disagrees with the appearance matches" in reg.reason, check.reason
 
 
-def test_blank_frames_are_registered_by_geometry(easy_sequence: Path, tmp_path: Path) -> None:
+def test_blank_frames_are_registered_by_geometry(easy_sequence: Path, tmp_path: Path, monkeypatch) -> None:  # noqa: ANN001
     folder = shutil.copytree(easy_sequence, tmp_path / "blank")
     rgb = sorted((folder / "rgb").iterdir())
     for path in rgb[6:8]:  # lights out: no keypoint at all
@@ -111,7 +111,10 @@ def test_blank_frames_are_registered_by_geometry(easy_sequence: Path, tmp_path: 
     features = read_manifest(write_manifest("features", rows, tmp_path / "features.parquet", {}), "features")
     assert [r["num_keypoints"] for r in rows][6:8] == [0, 0]
     without, _ = match_sequence(features, tmp_path / "m0.bin", 0, MatchStageConfig(geometric=GeometricConfig(enabled=False)))
+    monkeypatch.setenv("SYNCPOSE_UNIT_CPUS", "2")  # the clouds made on two threads ...
     rows_g, stats = match_sequence(features, tmp_path / "m1.bin", 0, MatchStageConfig(), frames=frames)
+    monkeypatch.setenv("SYNCPOSE_UNIT_CPUS", "1")  # ... give the records one thread gives
+    assert match_sequence(features, tmp_path / "m2.bin", 0, MatchStageConfig(), frames=frames)[0] == rows_g
     blank = lambda r: r["i"] in (6, 7) or r["j"] in (6, 7)  # noqa: E731
     assert not any(r["accepted"] for r in without if blank(r))
     geometric = [r for r in rows_g if r["method"] == "geometric"]
