@@ -310,10 +310,10 @@ def second_chance(regs: list[PairRegistration], frames: list[dict[str, Any]], st
     with ThreadPoolExecutor(max_workers=workers) as pool:
         for start in track(range(0, len(todo), block), "geometric second chance"):
             chunk = todo[start : start + block]
-            needed = sorted({f for k in chunk for f in (regs[k].i, regs[k].j)} - set(clouds))
+            needed = sorted({f for k in chunk for f in (regs[k].i, regs[k].j)} - clouds.keys())
             clouds.update(zip(needed, pool.map(make, needed)))
             for k in chunk:
-                _second_chance_pair(k, regs, clouds, store, registration, config, rng)
+                regs[k] = _second_chance_pair(regs[k], clouds, store, registration, config, rng)
                 accepted += regs[k].accepted
             for f in [f for f in clouds if last_use[f] < start + block]:
                 del clouds[f]
@@ -322,13 +322,14 @@ def second_chance(regs: list[PairRegistration], frames: list[dict[str, Any]], st
     return {"geometric_tried": len(todo), "geometric_accepted": accepted}
 
 
-def _second_chance_pair(k: int, regs: list[PairRegistration], clouds: dict[int, Cloud | None], store: FeatureStore,
-                        registration: RegistrationConfig, config: GeometricConfig, rng: np.random.Generator) -> None:
-    """Register pair ``regs[k]`` from its frames' clouds and the appearance matches, replacing its record."""
-    reg = regs[k]
+def _second_chance_pair(reg: PairRegistration, clouds: dict[int, Cloud | None], store: FeatureStore,
+                        registration: RegistrationConfig, config: GeometricConfig, rng: np.random.Generator
+                        ) -> PairRegistration:
+    """Pair ``reg`` registered from its frames' clouds and the appearance matches: its new record (``reg``
+    itself when a frame has no cloud)."""
     ci, cj = clouds[reg.i], clouds[reg.j]
     if ci is None or cj is None:
-        return
+        return reg
     pts_i = pts_j = np.zeros((0, 3))
     if store.counts[reg.i] and store.counts[reg.j]:
         desc = [torch.from_numpy(np.array(store.frame_descriptors(f), dtype=np.float32)) for f in (reg.i, reg.j)]
@@ -336,4 +337,4 @@ def _second_chance_pair(k: int, regs: list[PairRegistration], clouds: dict[int, 
         n = int(m.counts[0])
         pts_i = np.asarray(store.frame_points(reg.i), dtype=np.float64)[m.idx_a[0, :n].numpy()]
         pts_j = np.asarray(store.frame_points(reg.j), dtype=np.float64)[m.idx_b[0, :n].numpy()]
-    regs[k], _ = register_geometric(ci, cj, reg, pts_i, pts_j, registration, config, rng)
+    return register_geometric(ci, cj, reg, pts_i, pts_j, registration, config, rng)[0]
