@@ -164,14 +164,19 @@ def _open_store(layout, label: str, sequence: str) -> FeatureStore:  # noqa: ANN
     return FeatureStore.from_manifest(read_manifest(layout.features(label, sequence), "features"))
 
 
-def _registrations(table) -> list[PairRegistration]:  # noqa: ANN001
+def _registrations(table, matches_path: Path) -> list[PairRegistration]:  # noqa: ANN001
+    """The pairs manifest ``table`` as registrations, each with its inlier matches from ``matches_path``: a pair
+    that the sync stage does not match again (GART skips it, cannot register it, or is off) is written out
+    with these, so the refine stage still builds its tracks from them."""
     from stages.common.registration import PairRegistration
 
     poses, _ = column_to_matrices(table.column("cam_i_from_cam_j"))
     rows = table.select(["i", "j", "num_matches", "num_inliers", "inlier_ratio", "residual_m", "confidence",
                          "accepted", "reason", "method"]).to_pylist()
+    matches = read_matches(matches_path, table.column("match_offset").to_numpy(), table.column("match_count").to_numpy())
     return [PairRegistration(r["i"], r["j"], p, r["num_matches"], r["num_inliers"], r["inlier_ratio"], r["residual_m"],
-                             r["confidence"], r["accepted"], r["reason"], method=r["method"]) for r, p in zip(rows, poses)]
+                             r["confidence"], r["accepted"], r["reason"], matches=m, method=r["method"])
+            for r, p, m in zip(rows, poses, matches)]
 
 
 class MatchStep(EstimatorStep):
@@ -223,7 +228,7 @@ class SyncStep(EstimatorStep):
             frames = read_manifest(layout.frames(sequence), "frames")
             store = _open_store(layout, self.label, sequence)
             table = read_manifest(layout.pairs(self.label, "match", sequence), "pairs")
-            regs = _registrations(table)
+            regs = _registrations(table, layout.matches(self.label, "match", sequence))
             cameras = np.stack([frames.column(c).to_numpy().astype(np.float64)
                                 for c in ("width", "height", "fx", "fy", "cx", "cy")], axis=1)
             sync = self.conf.sync

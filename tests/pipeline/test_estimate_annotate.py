@@ -139,6 +139,22 @@ def test_a_corrupt_features_file_fails_only_its_sequence(annotated: tuple[Path, 
     assert store.exists()
 
 
+def test_pairs_the_sync_stage_does_not_match_again_keep_their_matches(dataset: Path, annotated: tuple[Path, str],
+                                                                      tmp_path: Path) -> None:
+    """With GART off no pair is matched again: the sync stage's pairs must carry the match stage's inlier
+    matches, or the refine stage would build its tracks from nothing."""
+    run = tmp_path / "run"
+    shutil.copytree(annotated[0], run)
+    code, out = cli("annotate", "--dataset", "folder", "--root", dataset, "--run-dir", run, "--sequences", "easy", "--no-finetune", "--from", "sync",
+                    "--until", "refine", "--set", "sync.gart_schedule=[]")
+    assert code == 0, out
+    pairs = run / "manifests" / "pairs" / LABEL
+    matched = {(r["i"], r["j"]): r for r in read_manifest(pairs / "match" / "easy.parquet", "pairs").to_pylist()}
+    synced = read_manifest(pairs / "sync" / "easy.parquet", "pairs").to_pylist()
+    accepted = [r for r in synced if r["accepted"]]
+    assert accepted and all(r["match_count"] == matched[r["i"], r["j"]]["match_count"] > 0 for r in accepted)
+    assert _quality(run, "easy")["refinement"] != "none"
+
 @pytest.fixture(scope="module")
 def subprocess_reference(clean_run: tuple[Path, str, dict[str, pa.Table]]) -> dict[str, pa.Table]:
     return clean_run[2]
