@@ -173,7 +173,8 @@ def _registrations(table, matches_path: Path) -> list[PairRegistration]:  # noqa
     poses, _ = column_to_matrices(table.column("cam_i_from_cam_j"))
     rows = table.select(["i", "j", "num_matches", "num_inliers", "inlier_ratio", "residual_m", "confidence",
                          "accepted", "reason", "method"]).to_pylist()
-    matches = read_matches(matches_path, table.column("match_offset").to_numpy(), table.column("match_count").to_numpy())
+    matches = read_matches(matches_path, table.column("match_offset").to_numpy(),
+                           table.column("match_count").to_numpy())
     return [PairRegistration(r["i"], r["j"], p, r["num_matches"], r["num_inliers"], r["inlier_ratio"], r["residual_m"],
                              r["confidence"], r["accepted"], r["reason"], matches=m, method=r["method"])
             for r, p, m in zip(rows, poses, matches)]

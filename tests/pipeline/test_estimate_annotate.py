@@ -145,8 +145,8 @@ def test_pairs_the_sync_stage_does_not_match_again_keep_their_matches(dataset: P
     matches, or the refine stage would build its tracks from nothing."""
     run = tmp_path / "run"
     shutil.copytree(annotated[0], run)
-    code, out = cli("annotate", "--dataset", "folder", "--root", dataset, "--run-dir", run, "--sequences", "easy", "--no-finetune", "--from", "sync",
-                    "--until", "refine", "--set", "sync.gart_schedule=[]")
+    code, out = cli("annotate", "--dataset", "folder", "--root", dataset, "--run-dir", run, "--sequences", "easy",
+                    "--no-finetune", "--from", "sync", "--until", "refine", "--set", "sync.gart_schedule=[]")
     assert code == 0, out
     pairs = run / "manifests" / "pairs" / LABEL
     matched = {(r["i"], r["j"]): r for r in read_manifest(pairs / "match" / "easy.parquet", "pairs").to_pylist()}
@@ -154,6 +154,7 @@ def test_pairs_the_sync_stage_does_not_match_again_keep_their_matches(dataset: P
     accepted = [r for r in synced if r["accepted"]]
     assert accepted and all(r["match_count"] == matched[r["i"], r["j"]]["match_count"] > 0 for r in accepted)
     assert _quality(run, "easy")["refinement"] != "none"
+
 
 @pytest.fixture(scope="module")
 def subprocess_reference(clean_run: tuple[Path, str, dict[str, pa.Table]]) -> dict[str, pa.Table]:
