@@ -102,7 +102,11 @@ def solve(num_frames: int, graph: Graph, config: SyncStageConfig) -> Solution:
         c_pairs = torch.from_numpy(sub[pairs[edges].numpy()])
         c_trans, c_conf = transforms[edges], conf[edges].clone()
         c_verified = verified[edges]
-        rejected = _long_edges_against_short(len(members), c_pairs, c_trans, c_conf, config) & ~c_verified
+        beyond_gate, beyond_drift = _long_edges_against_short(len(members), c_pairs, c_trans, c_conf, config)
+        rejected = (beyond_gate & ~c_verified) | beyond_drift
+        if (beyond_drift & c_verified).any():
+            log.info("%d long pairs that their depth maps verify are off the short-pair solution by more than "
+                     "drift; not used", int((beyond_drift & c_verified).sum()))
         if rejected.any():
             c_conf[torch.from_numpy(rejected)] = 0.0
             log.info("%d of %d long pairs disagree with the short-pair solution; not used", int(rejected.sum()), len(edges))
@@ -131,23 +135,26 @@ def solve(num_frames: int, graph: Graph, config: SyncStageConfig) -> Solution:
 
 
 def _long_edges_against_short(num_views: int, pairs: torch.Tensor, transforms: torch.Tensor, conf: torch.Tensor,
-                              config: SyncStageConfig) -> np.ndarray:
-    """[E] bool: long edges (span > short_span) that the robust solution of the short edges contradicts.
+                              config: SyncStageConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Long edges (span > short_span) that the robust solution of the short edges contradicts: ([E] bool
+    beyond ``long_max_*``, [E] bool beyond ``verified_max_*``, more than drift of that solution explains).
 
     Only when the short edges alone connect every view (the robust solve needs a connected graph; a graph
     of several components is joined by bridges later); otherwise nothing is rejected.
     """
     span = (pairs[:, 1] - pairs[:, 0]).abs()
-    rejected = np.zeros(len(pairs), bool)
+    none = np.zeros(len(pairs), bool)
     if config.short_span is None or not bool((span > config.short_span).any()):
-        return rejected
+        return none, none
     short = (span <= config.short_span) & (conf > 0)
     if int(syncmatch.connected_components(num_views, pairs[short]).max()) != 0:
-        return rejected
+        return none, none
     base = syncmatch.robust_synchronize(num_views, pairs[short], transforms[short], conf[short], config.robust())
-    rot, trans = syncmatch.pair_residuals(base.world_from_cam, pairs, transforms)
-    bad = (rot.numpy() > config.long_max_rotation_deg) | (trans.numpy() > config.long_max_translation_m)
-    return bad & (span > config.short_span).numpy()
+    rot, trans = (v.numpy() for v in syncmatch.pair_residuals(base.world_from_cam, pairs, transforms))
+    long = (span > config.short_span).numpy()
+    gate = (rot > config.long_max_rotation_deg) | (trans > config.long_max_translation_m)
+    drift = (rot > config.verified_max_rotation_deg) | (trans > config.verified_max_translation_m)
+    return gate & long, drift & long
 
 
 def pose_loop_candidates(world_from_cam: np.ndarray, registered: np.ndarray, known: set[tuple[int, int]],

@@ -68,8 +68,11 @@ def test_pose_loops_pair_revisits_far_apart_in_time() -> None:
     assert len(pose_loop_candidates(poses, np.ones(n, bool), {tuple(p) for p in loops.tolist()}, conf)) == 0
 
 
-def test_consistent_wrong_long_pairs_do_not_outvote_the_short_ones() -> None:
-    """Repeated structure (identical walls) registers far-apart frames consistently but 90 degrees off."""
+@pytest.mark.parametrize("depth_verified", [False, True])
+def test_consistent_wrong_long_pairs_do_not_outvote_the_short_ones(depth_verified: bool) -> None:
+    """Repeated structure (identical walls) registers far-apart frames consistently but 90 degrees off; a
+    room's corners can make such pairs agree in depth too (sparse_easy), and a verified pair is exempt only
+    from the gate that drift can exceed, not from the one a quarter turn does."""
     n = 30
     truth = random_walk_poses(n, torch.Generator().manual_seed(2), step_deg=2.0, step_m=0.03).numpy()
     turn = np.eye(4)
@@ -80,7 +83,9 @@ def test_consistent_wrong_long_pairs_do_not_outvote_the_short_ones() -> None:
     cross = [(i, j) for i in range(15) for j in range(15, n) if j - i > 4]
     rel_short = relative_transforms(torch.from_numpy(truth), torch.tensor(short)).numpy()
     rel_cross = relative_transforms(torch.from_numpy(ghost), torch.tensor(cross)).numpy()
-    graph = Graph(np.array(short + cross), np.concatenate([rel_short, rel_cross]), np.ones(len(short) + len(cross)))
+    verified = np.array([False] * len(short) + [depth_verified] * len(cross))
+    graph = Graph(np.array(short + cross), np.concatenate([rel_short, rel_cross]), np.ones(len(short) + len(cross)),
+                  verified)
     assert len(cross) > len(short)  # the wrong pairs are the majority
     solution = solve(n, graph, SyncStageConfig())
     assert _aligned_error(solution.world_from_cam, truth, list(range(n))) < 1e-5
