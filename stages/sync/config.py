@@ -31,10 +31,10 @@ class SyncStageConfig:
     long_max_rotation_deg: float = 10.0
     long_max_translation_m: float = 0.3
     # A pair its depth maps verify (below) is exempt from that gate, which drift of the short pairs' solution
-    # can exceed on long sequences, but not from this one: a room's corners and repeated walls agree in depth
-    # under a quarter turn too (sparse_easy: 0.48-1.0 of a wrong pair's depth pixels agree, 0.85 median).
+    # can exceed on long sequences, but not from this rotation bound: a room's corners and repeated walls
+    # agree in depth under a quarter turn too (sparse_easy: 0.48-1.0 of a wrong pair's depth pixels agree,
+    # 0.85 median). No translation bound: the short pairs of a 1,000-frame long_loop drift by more than 1 m.
     verified_max_rotation_deg: float = 30.0
-    verified_max_translation_m: float = 1.0
     # Longer pairs are checked against their depth maps (stages.sync.depth_witness): rejected when fewer than
     # this share of depth pixels agree (within depth_check_tolerance * depth + depth_check_floor_m) under
     # the pair's transform, verified (trusted from the first solve, exempt from the gate above) otherwise.
@@ -71,11 +71,9 @@ class SyncStageConfig:
             raise ValueError("sync: depth_check_tolerance must be > 0, depth_check_floor_m >= 0 and "
                              f"depth_check_samples >= 50, got {self.depth_check_tolerance}, "
                              f"{self.depth_check_floor_m}, {self.depth_check_samples}")
-        if self.verified_max_rotation_deg < self.long_max_rotation_deg or \
-                self.verified_max_translation_m < self.long_max_translation_m:
-            raise ValueError("sync: verified_max_rotation_deg / verified_max_translation_m must be at least "
-                             f"long_max_rotation_deg / long_max_translation_m, got {self.verified_max_rotation_deg} / "
-                             f"{self.verified_max_translation_m}")
+        if self.verified_max_rotation_deg < self.long_max_rotation_deg:
+            raise ValueError("sync: verified_max_rotation_deg must be at least long_max_rotation_deg, got "
+                             f"{self.verified_max_rotation_deg} < {self.long_max_rotation_deg}")
         if self.bridge_velocity_frames < 0:
             raise ValueError(f"sync: bridge_velocity_frames must be >= 0, got {self.bridge_velocity_frames}")
 

@@ -137,7 +137,8 @@ def solve(num_frames: int, graph: Graph, config: SyncStageConfig) -> Solution:
 def _long_edges_against_short(num_views: int, pairs: torch.Tensor, transforms: torch.Tensor, conf: torch.Tensor,
                               config: SyncStageConfig) -> tuple[np.ndarray, np.ndarray]:
     """Long edges (span > short_span) that the robust solution of the short edges contradicts: ([E] bool
-    beyond ``long_max_*``, [E] bool beyond ``verified_max_*``, more than drift of that solution explains).
+    beyond ``long_max_*``, [E] bool turned by more than ``verified_max_rotation_deg``, more than drift of that
+    solution explains).
 
     Only when the short edges alone connect every view (the robust solve needs a connected graph; a graph
     of several components is joined by bridges later); otherwise nothing is rejected.
@@ -153,7 +154,7 @@ def _long_edges_against_short(num_views: int, pairs: torch.Tensor, transforms: t
     rot, trans = (v.numpy() for v in syncmatch.pair_residuals(base.world_from_cam, pairs, transforms))
     long = (span > config.short_span).numpy()
     gate = (rot > config.long_max_rotation_deg) | (trans > config.long_max_translation_m)
-    drift = (rot > config.verified_max_rotation_deg) | (trans > config.verified_max_translation_m)
+    drift = rot > config.verified_max_rotation_deg
     return gate & long, drift & long
 
 
