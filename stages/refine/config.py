@@ -174,6 +174,10 @@ class RefineConfig:
     max_step_change_m: float = 0.05  # between consecutive registered frames: the refinement may change the
     max_step_change_ratio: float = 0.5  # relative translation by at most this (+ this share of the step)
     max_step_change_deg: float = 5.0  # and the relative rotation by at most this
+    # ... unless the dense odometry between those two frames witnesses the change: every odometry estimate of
+    # the step is within those bounds of the refined step and nearer to it than to the synchronized one
+    # (real_fast_motion: the two steps refused moved 7.7 and 9.4 cm, each towards the truth, 6.3 -> 2.5 cm)
+    step_witness: bool = True
     seed: int = 0
     # The dense joint refinement (stages.refine.joint) as a third candidate; kept only when it passes the
     # step guard, does not raise the depth-free held-aside error by more than joint_pixel_tolerance (relative)
@@ -202,6 +206,11 @@ class RefineConfig:
     # The first window's readout is looked at after this many iterations (0: never): below half of
     # min_readout_shift_px there, the shutter's bundle adjustment stops and the plain one runs at once
     readout_probe_iterations: int = 3
+    # The tracks' matches per pair (stages.refine.track_source): "sync" (GART's, which lean towards the
+    # synchronized poses they were found with) or "match" (the match stage's, found by the descriptors alone,
+    # where they hold at least tracks_min_ratio times GART's inliers; GART's otherwise)
+    tracks: str = "sync"
+    tracks_min_ratio: float = 0.0
 
     def __post_init__(self) -> None:
         if self.method not in ("bundle", "none"):
@@ -210,5 +219,9 @@ class RefineConfig:
             raise ValueError(f"refine check must be 'pixels', 'depth' or 'both', got {self.check!r}")
         if not 0.0 < self.max_readout_s <= 0.2:
             raise ValueError(f"refine max_readout_s must be in (0, 0.2] s, got {self.max_readout_s}")
+        if self.tracks not in ("sync", "match"):
+            raise ValueError(f"refine tracks must be 'sync' or 'match', got {self.tracks!r}")
+        if self.tracks_min_ratio < 0:
+            raise ValueError(f"refine tracks_min_ratio must be >= 0, got {self.tracks_min_ratio}")
         if self.readout_probe_iterations < 0:
             raise ValueError(f"refine readout_probe_iterations must be >= 0, got {self.readout_probe_iterations}")

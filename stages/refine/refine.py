@@ -30,6 +30,7 @@ from .factor_timing import estimate_time_offset, time_aligned
 from .holdout import holdout_error, holdout_triangulation_error, split_holdout
 from .joint import Calibration, JointConfig, dense_frame, depth_trajectory, joint_adjust, undistort_depth
 from .odometry import dense_odometry
+from .pose_factors import PoseFactors
 from .rolling_shutter import RollingShutter, body_velocity
 from .shared_error import shared_keypoint_error
 from .tracks import build_tracks
@@ -51,23 +52,63 @@ class RefineOutcome:
     readout_estimate_s: float | None = None  # the bundle adjustment's readout where it mattered, kept or not
 
 
-def largest_step_change(before: np.ndarray, after: np.ndarray, registered: np.ndarray, config: RefineConfig
-                        ) -> str | None:
+def _step_change(step_before: np.ndarray, step_after: np.ndarray) -> tuple[float, float]:
+    """(metres, degrees) between two relative poses [4 x 4]."""
+    moved = float(np.linalg.norm(step_after[:3, 3] - step_before[:3, 3]))
+    cos = (np.trace(step_before[:3, :3].T @ step_after[:3, :3]) - 1.0) / 2.0
+    return moved, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def odometry_steps(factors: PoseFactors | None) -> dict[tuple[int, int], list[np.ndarray]]:
+    """The dense odometry's estimates of cam_a_from_cam_b [4 x 4] per frame pair (a < b) of ``factors``."""
+    steps: dict[tuple[int, int], list[np.ndarray]] = {}
+    if factors is None:
+        return steps
+    for a, b, m in zip(factors.a, factors.b, factors.cam_b_from_cam_a):
+        a, b = int(a), int(b)
+        if a < b:
+            steps.setdefault((a, b), []).append(np.linalg.inv(m))
+        else:
+            steps.setdefault((b, a), []).append(m)
+    return steps
+
+
+def largest_step_change(before: np.ndarray, after: np.ndarray, registered: np.ndarray, config: RefineConfig,
+                        witness: dict[tuple[int, int], list[np.ndarray]] | None = None) -> str | None:
     """Why ``after`` [N x 4 x 4] is not a small correction of ``before`` (world_from_cam) between consecutive
     registered frames, or None when it is. A frame the bundle adjustment constrains weakly can be thrown
     far away (its few residuals all land in the robust loss's flat tail) while the held-aside tracks,
-    scored by their median, barely notice; correcting depth bias or drift changes each step by little."""
+    scored by their median, barely notice; correcting depth bias or drift changes each step by little.
+
+    witness: the dense odometry's estimates of steps (:func:`odometry_steps`); a larger change of a step is
+    a correction where every estimate of that step lies within the bounds of the new step and nearer to it
+    than to the old one (with ``config.step_witness``). A thrown frame is where no odometry puts it."""
     idx = np.flatnonzero(registered)
+    witnessed = 0
     for a, b in zip(idx[:-1], idx[1:]):
         step_before = np.linalg.inv(before[a]) @ before[b]
         step_after = np.linalg.inv(after[a]) @ after[b]
-        moved = float(np.linalg.norm(step_after[:3, 3] - step_before[:3, 3]))
+        moved, turned = _step_change(step_before, step_after)
         limit = config.max_step_change_m + config.max_step_change_ratio * float(np.linalg.norm(step_before[:3, 3]))
-        cos = (np.trace(step_before[:3, :3].T @ step_after[:3, :3]) - 1.0) / 2.0
-        turned = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
-        if moved > limit or turned > config.max_step_change_deg:
-            return f"the step from frame {a} to {b} by {moved:.3f} m / {turned:.1f} deg"
+        if moved <= limit and turned <= config.max_step_change_deg:
+            continue
+        seen = (witness or {}).get((int(a), int(b)), []) if config.step_witness else []
+        if seen and all(_witnesses(m, step_before, step_after, limit, config.max_step_change_deg) for m in seen):
+            witnessed += 1
+            continue
+        return f"the step from frame {a} to {b} by {moved:.3f} m / {turned:.1f} deg"
+    if witnessed:
+        log.info("%d larger step changes witnessed by the dense odometry", witnessed)
     return None
+
+
+def _witnesses(measured: np.ndarray, step_before: np.ndarray, step_after: np.ndarray, limit_m: float,
+               limit_deg: float) -> bool:
+    """Whether an odometry estimate [4 x 4] of a step lies within the bounds of the new step and nearer to it
+    than to the old one."""
+    to_after, turned_after = _step_change(measured, step_after)
+    to_before, _ = _step_change(measured, step_before)
+    return to_after <= limit_m and turned_after <= limit_deg and to_after < to_before
 
 
 def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.ndarray, world_from_cam: np.ndarray,
@@ -113,12 +154,13 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
         tau = estimate_time_offset(factors, world_from_cam, timestamps, depth_ts, config.odometry)
         if config.odometry.time_align:
             factors = time_aligned(factors, world_from_cam, timestamps, depth_ts, tau)
+    witness = odometry_steps(factors)
     sparse = _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score, fixed,
-                               config, factors, shutter)
+                               config, factors, shutter, witness)
     if factors is not None and len(factors) and config.shared_error_ratio > 0:
         modelled = shutter if sparse.readout_s is not None else None  # the shutter where the bundle modelled it
         sparse = _shared_error_candidate(sparse, world_from_cam, timestamps, depth_ts, intrinsics, registered, train,
-                                         pixels, depths, fixed, frames, factors, tau, config, modelled)
+                                         pixels, depths, fixed, frames, factors, tau, config, modelled, witness)
     if frames is None or not config.joint_enabled:
         return sparse
     held_shutter = None
@@ -126,7 +168,7 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
         held_shutter = dataclasses.replace(shutter, velocity=body_velocity(sparse.world_from_cam, timestamps),
                                            readout_s=sparse.readout_estimate_s, estimate=False)
     return _joint_candidate(sparse, world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score,
-                            fixed, pair_frames, frames, config, held_shutter)
+                            fixed, pair_frames, frames, config, held_shutter, witness)
 
 
 def rolling_shutter(world_from_cam: np.ndarray, timestamps: np.ndarray, intrinsics: np.ndarray,
@@ -147,7 +189,7 @@ def rolling_shutter(world_from_cam: np.ndarray, timestamps: np.ndarray, intrinsi
 
 
 def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score, fixed,
-                      config: RefineConfig, factors=None, shutter=None) -> RefineOutcome:  # noqa: ANN001
+                      config: RefineConfig, factors=None, shutter=None, witness=None) -> RefineOutcome:  # noqa: ANN001
     """The sparse bundle adjustment (with the odometry ``factors`` when given), kept over the synchronized poses
     unless a held-aside error rises by more than ``-min_gain``."""
     before = score(world_from_cam)
@@ -176,7 +218,7 @@ def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train,
         log.warning("bundle adjustment produced non-finite poses; kept the synchronized ones")
         return RefineOutcome(world_from_cam, "none", None, before, None, "bundle adjustment not finite")
     refined = interpolate_missing(refined, timestamps, registered)
-    jump = largest_step_change(world_from_cam, refined, registered, config)
+    jump = largest_step_change(world_from_cam, refined, registered, config, witness)
     if jump is not None:
         log.warning("bundle adjustment moved %s; kept the synchronized poses", jump)
         return RefineOutcome(world_from_cam, "none", None, None, None, f"bundle adjustment moved {jump}",
@@ -209,7 +251,7 @@ def _depth_timestamps(frames: list[dict[str, Any]]) -> np.ndarray:
 
 def _shared_error_candidate(kept: RefineOutcome, world_from_cam, timestamps, depth_ts, intrinsics, registered, train,
                             pixels, depths, fixed, frames, factors, tau: float, config: RefineConfig,
-                            shutter: RollingShutter | None = None) -> RefineOutcome:  # noqa: ANN001
+                            shutter: RollingShutter | None = None, witness=None) -> RefineOutcome:  # noqa: ANN001
     """The bundle adjustment with the keypoints' shared per-frame error, when the odometry finds one
     (:mod:`stages.refine.shared_error`); it replaces the kept candidate when it passes the step guard and lowers
     the dense depth residual consistently over frame pairs (the held-aside keypoints share the error it models,
@@ -230,7 +272,7 @@ def _shared_error_candidate(kept: RefineOutcome, world_from_cam, timestamps, dep
     if not np.isfinite(refined[registered]).all():
         return dataclasses.replace(kept, reason=f"{kept.reason}; shared-error bundle not finite")
     refined = interpolate_missing(refined, timestamps, registered)
-    jump = largest_step_change(world_from_cam, refined, registered, config)
+    jump = largest_step_change(world_from_cam, refined, registered, config, witness)
     if jump is not None:
         log.warning("bundle adjustment with the shared error moved %s; not kept", jump)
         return dataclasses.replace(kept, reason=f"{kept.reason}; shared-error bundle moved {jump}")
@@ -293,7 +335,7 @@ def _dense_frames(frames: list[dict[str, Any]], config: JointConfig):  # noqa: A
 
 def _joint_candidate(kept: RefineOutcome, world_from_cam, timestamps, intrinsics, registered, train, pixels, depths,
                      score, fixed, pair_frames, frames, config: RefineConfig,
-                     shutter: RollingShutter | None = None) -> RefineOutcome:
+                     shutter: RollingShutter | None = None, witness=None) -> RefineOutcome:  # noqa: ANN001
     """The dense joint refinement against the candidate kept so far (synchronized or sparse); ``shutter``: the
     rolling shutter with the bundle adjustment's readout, held."""
     depth_ts = _depth_timestamps(frames)
@@ -308,7 +350,7 @@ def _joint_candidate(kept: RefineOutcome, world_from_cam, timestamps, intrinsics
         return dataclasses.replace(kept, reason=f"{kept.reason}; joint not finite", calibration=calib)
     refined = interpolate_missing(refined, timestamps, registered)
     kept = dataclasses.replace(kept, joint_world_from_cam=refined)
-    jump = largest_step_change(world_from_cam, refined, registered, config)
+    jump = largest_step_change(world_from_cam, refined, registered, config, witness)
     if jump is not None:
         log.warning("joint refinement moved %s; not kept", jump)
         return dataclasses.replace(kept, reason=f"{kept.reason}; joint moved {jump}", calibration=calib)

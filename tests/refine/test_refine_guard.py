@@ -42,3 +42,41 @@ def test_unregistered_frames_are_not_judged() -> None:
     registered = np.ones(10, bool)
     registered[4] = False
     assert largest_step_change(before, after, registered, config) is None
+
+
+def test_a_larger_change_the_dense_odometry_witnesses_is_a_correction() -> None:
+    """real_fast_motion: the two steps the guard refused moved 7.7 and 9.4 cm, each towards the truth; the
+    odometry between those frames saw the step where the refinement put it."""
+    config = RefineConfig()
+    before = _line(10, 0.02)
+    after = before.copy()
+    after[5:, 1, 3] += 0.08  # the step from frame 4 to 5 moved by 8 cm (limit 5 cm + half of 2 cm)
+    registered = np.ones(10, bool)
+    assert "frame 4 to 5" in (largest_step_change(before, after, registered, config) or "")
+    corrected = np.linalg.inv(after[4]) @ after[5]
+    near = corrected.copy()
+    near[1, 3] -= 0.01  # the odometry 1 cm from the new step, 7 cm from the old one
+    assert largest_step_change(before, after, registered, config, {(4, 5): [near, corrected]}) is None
+    old = np.linalg.inv(before[4]) @ before[5]
+    # one estimate that agrees with the old step, a witness of another pair, or the check off: refused
+    assert largest_step_change(before, after, registered, config, {(4, 5): [near, old]}) is not None
+    assert largest_step_change(before, after, registered, config, {(3, 5): [near]}) is not None
+    off = RefineConfig(step_witness=False)
+    assert largest_step_change(before, after, registered, off, {(4, 5): [near]}) is not None
+    thrown = before.copy()
+    thrown[5, :3, 3] += np.array([1.5, -0.8, 0.4])  # a thrown frame: the odometry puts it nowhere near
+    assert largest_step_change(before, thrown, registered, config, {(4, 5): [old], (5, 6): [old]}) is not None
+
+
+def test_odometry_steps_are_keyed_by_the_earlier_frame() -> None:
+    from stages.refine.pose_factors import PoseFactors
+    from stages.refine.refine import odometry_steps
+
+    m = np.eye(4)
+    m[0, 3] = 0.1  # cam_b_from_cam_a
+    factors = PoseFactors([2, 7], [3, 6], np.stack([m, m]), np.tile(np.eye(6), (2, 1, 1)))
+    steps = odometry_steps(factors)
+    assert set(steps) == {(2, 3), (6, 7)}
+    np.testing.assert_allclose(steps[(2, 3)][0][0, 3], -0.1)  # cam_a_from_cam_b of 2 -> 3
+    np.testing.assert_allclose(steps[(6, 7)][0][0, 3], 0.1)  # (7 -> 6 measured): cam_6_from_cam_7 as given
+    assert odometry_steps(None) == {}
