@@ -51,7 +51,7 @@ def colour_from_depth_motion(world_from_cam: np.ndarray, timestamps: np.ndarray,
 def aligned(factors: PoseFactors, motion: np.ndarray) -> PoseFactors:
     """``factors`` with each measurement M (a, b) replaced by E_b M E_a^-1 (module docstring); motion: [N x 4 x 4]."""
     moved = motion[factors.b] @ factors.cam_b_from_cam_a @ np.linalg.inv(motion[factors.a])
-    return PoseFactors(factors.a, factors.b, moved, factors.information, factors.noise_m, factors.group)
+    return PoseFactors(factors.a, factors.b, moved, factors.information, factors.noise_m, factors.group, factors.far)
 
 
 def rotation_disagreement(factors: PoseFactors, world_from_cam: np.ndarray) -> float:

@@ -206,7 +206,8 @@ def dense_odometry(frames: list[dict[str, Any]], world_from_cam: np.ndarray, reg
                            np.concatenate([hybrid.b, plane.b]).astype(np.int64),
                            np.concatenate([hybrid.cam_b_from_cam_a, plane.cam_b_from_cam_a]),
                            np.concatenate([hybrid.information, plane.information]),
-                           group=np.concatenate([np.zeros(len(hybrid)), np.ones(len(plane))]))
+                           group=np.concatenate([np.zeros(len(hybrid)), np.ones(len(plane))]),
+                           far=hybrid.far + plane.far)
     (c_hybrid, n_hybrid), (c_plane, n_plane) = closure_noise(hybrid), closure_noise(plane)
     if c_plane is None or n_plane < config.min_triangles:
         chosen = hybrid
@@ -278,6 +279,7 @@ def _odometry_terms(frames: list[dict[str, Any]], world_from_cam: np.ndarray, re
 
     kept: dict[str, tuple[list, list, list, list]] = {t: ([], [], [], []) for t in terms}
     refused = {t: {"failed": 0, "overlap": 0, "moved": 0} for t in terms}
+    far: dict[str, list[tuple[int, int, np.ndarray]]] = {t: [] for t in terms}  # the "moved" ones
     seconds, reading = dict.fromkeys(terms, 0.0), 0.0  # aligning with each term, reading the frames
     threads = o3d.utility.get_max_threads()
     try:
@@ -303,7 +305,7 @@ def _odometry_terms(frames: list[dict[str, Any]], world_from_cam: np.ndarray, re
                     results = list(pool.map(lambda pair: align(term, pair), chunk))
                     seconds[term] += time.perf_counter() - began
                     for (a, b), result in zip(chunk, results):
-                        _keep_result(a, b, result, config, kept[term], refused[term])
+                        _keep_result(a, b, result, config, kept[term], refused[term], far[term])
     finally:
         o3d.utility.set_max_threads(threads)
     out = {}
@@ -311,9 +313,10 @@ def _odometry_terms(frames: list[dict[str, Any]], world_from_cam: np.ndarray, re
         a_out, b_out, meas, info_out = kept[term]
         if not a_out:
             log.info("dense odometry (%s): none of %d pairs kept (refused: %s)", term, len(pairs), refused[term])
-            out[term] = PoseFactors.empty()
+            out[term] = PoseFactors.empty(far[term])
             continue
-        factors = weighted(PoseFactors(np.array(a_out), np.array(b_out), np.array(meas), np.array(info_out)), config)
+        factors = weighted(PoseFactors(np.array(a_out), np.array(b_out), np.array(meas), np.array(info_out),
+                                       far=far[term]), config)
         log.info("dense odometry (%s): %d of %d pairs kept (refused: %s), noise %s, aligned in %.1f s", term,
                  len(factors), len(pairs), refused[term],
                  "fixed" if factors.noise_m is None else f"{factors.noise_m * 1000:.2f} mm", seconds[term])
@@ -324,9 +327,11 @@ def _odometry_terms(frames: list[dict[str, Any]], world_from_cam: np.ndarray, re
 
 
 def _keep_result(a: int, b: int, result: tuple[bool, np.ndarray, np.ndarray, np.ndarray, int] | None,
-                 config: OdometryConfig, kept: tuple[list, list, list, list], refused: dict[str, int]) -> None:
+                 config: OdometryConfig, kept: tuple[list, list, list, list], refused: dict[str, int],
+                 far: list[tuple[int, int, np.ndarray]] | None = None) -> None:
     """Append one pair's alignment to ``kept`` (a, b, measurement, information / N) when it passes the gates
-    (module docstring), else count why it did not in ``refused``."""
+    (module docstring), else count why it did not in ``refused``; one refused for moving the starting pose too
+    far also goes to ``far`` as (a, b, measurement)."""
     if result is None:
         return
     ok, init, trans, info, valid = result
@@ -341,6 +346,8 @@ def _keep_result(a: int, b: int, result: tuple[bool, np.ndarray, np.ndarray, np.
     if (np.linalg.norm(change[:3, 3]) > config.max_change_m
             or np.degrees(rotation_angle(change[None, :3, :3])[0]) > config.max_change_deg):
         refused["moved"] += 1
+        if far is not None:
+            far.append((a, b, np.asarray(trans, dtype=np.float64)))
         return
     trans, info = _rounded(trans, info)
     for column, value in zip(kept, (a, b, trans, info / n)):
@@ -365,9 +372,9 @@ def weighted(factors: PoseFactors, config: OdometryConfig) -> PoseFactors:
     closure, triangles = closure_noise(factors) if config.closure_ratio > 0 else (None, 0)
     if closure is None or triangles < config.min_triangles:
         return PoseFactors(factors.a, factors.b, factors.cam_b_from_cam_a,
-                           factors.information * (config.points_per_edge / config.sigma_m**2))
+                           factors.information * (config.points_per_edge / config.sigma_m**2), far=factors.far)
     noise = float(np.clip(closure / config.closure_ratio, config.min_noise_m, config.max_noise_m))
     diagonal = np.diagonal(factors.information[:, 3:, 3:], axis1=1, axis2=2)  # [E x 3] translation information
     unit = np.median(np.sqrt(1.0 / np.median(diagonal, axis=1)))  # the edges' median noise at unit scale
     return PoseFactors(factors.a, factors.b, factors.cam_b_from_cam_a, factors.information * (unit / noise) ** 2,
-                       noise)
+                       noise, far=factors.far)

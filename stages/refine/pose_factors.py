@@ -29,7 +29,9 @@ class PoseFactors:
     """a, b: [E] int frames; cam_b_from_cam_a: [E x 4 x 4]; information: [E x 6 x 6] symmetric positive
     definite, on r = (rotation vector, translation) of the left error (module docstring), already divided
     by the noise (a residual of one sigma costs 1). noise_m: the per-axis translation noise the information
-    was scaled to, where it was estimated from the data (None: fixed weights)."""
+    was scaled to, where it was estimated from the data (None: fixed weights). far: alignments refused for
+    moving the starting relative pose too far, as (a, b, cam_b_from_cam_a [4 x 4]): no factors, only
+    witnesses for the refine stage's step guard."""
 
     a: np.ndarray
     b: np.ndarray
@@ -37,6 +39,7 @@ class PoseFactors:
     information: np.ndarray
     noise_m: float | None = None
     group: np.ndarray | None = None
+    far: list[tuple[int, int, np.ndarray]] | None = None
 
     def __post_init__(self) -> None:
         self.a = np.asarray(self.a, dtype=np.int64).reshape(-1)
@@ -49,17 +52,18 @@ class PoseFactors:
         self.group = np.zeros(e, dtype=np.int64) if self.group is None else np.asarray(self.group, np.int64).reshape(-1)
         if len(self.group) != e:
             raise ValueError(f"pose factors: {e} factors but {len(self.group)} groups")
+        self.far = [] if self.far is None else list(self.far)
 
     def __len__(self) -> int:
         return len(self.a)
 
     def subset(self, keep: np.ndarray) -> PoseFactors:
         return PoseFactors(self.a[keep], self.b[keep], self.cam_b_from_cam_a[keep], self.information[keep],
-                           self.noise_m, self.group[keep])
+                           self.noise_m, self.group[keep], self.far)
 
     @staticmethod
-    def empty() -> PoseFactors:
-        return PoseFactors(np.zeros(0), np.zeros(0), np.zeros((0, 4, 4)), np.zeros((0, 6, 6)))
+    def empty(far: list[tuple[int, int, np.ndarray]] | None = None) -> PoseFactors:
+        return PoseFactors(np.zeros(0), np.zeros(0), np.zeros((0, 4, 4)), np.zeros((0, 6, 6)), far=far)
 
 
 def triangle_closures(factors: PoseFactors) -> np.ndarray:

@@ -60,11 +60,13 @@ def _step_change(step_before: np.ndarray, step_after: np.ndarray) -> tuple[float
 
 
 def odometry_steps(factors: PoseFactors | None) -> dict[tuple[int, int], list[np.ndarray]]:
-    """The dense odometry's estimates of cam_a_from_cam_b [4 x 4] per frame pair (a < b) of ``factors``."""
+    """The dense odometry's estimates of cam_a_from_cam_b [4 x 4] per frame pair (a < b) of ``factors``, those
+    refused as factors for moving the synchronized step too far (``factors.far``) included."""
     steps: dict[tuple[int, int], list[np.ndarray]] = {}
     if factors is None:
         return steps
-    for a, b, m in zip(factors.a, factors.b, factors.cam_b_from_cam_a):
+    far = list(zip(*factors.far)) if factors.far else [(), (), ()]
+    for a, b, m in zip([*factors.a, *far[0]], [*factors.b, *far[1]], [*factors.cam_b_from_cam_a, *far[2]]):
         a, b = int(a), int(b)
         if a < b:
             steps.setdefault((a, b), []).append(np.linalg.inv(m))

@@ -74,9 +74,13 @@ def test_odometry_steps_are_keyed_by_the_earlier_frame() -> None:
 
     m = np.eye(4)
     m[0, 3] = 0.1  # cam_b_from_cam_a
-    factors = PoseFactors([2, 7], [3, 6], np.stack([m, m]), np.tile(np.eye(6), (2, 1, 1)))
+    far = np.eye(4)
+    far[0, 3] = 0.3  # an alignment refused as a factor for moving the synchronized step too far
+    factors = PoseFactors([2, 7], [3, 6], np.stack([m, m]), np.tile(np.eye(6), (2, 1, 1)), far=[(2, 3, far)])
     steps = odometry_steps(factors)
     assert set(steps) == {(2, 3), (6, 7)}
     np.testing.assert_allclose(steps[(2, 3)][0][0, 3], -0.1)  # cam_a_from_cam_b of 2 -> 3
+    np.testing.assert_allclose(steps[(2, 3)][1][0, 3], -0.3)  # the refused one is a witness too
     np.testing.assert_allclose(steps[(6, 7)][0][0, 3], 0.1)  # (7 -> 6 measured): cam_6_from_cam_7 as given
     assert odometry_steps(None) == {}
+    assert len(factors.subset(np.array([True, False])).far) == 1
