@@ -180,6 +180,20 @@ def _registrations(table, matches_path: Path) -> list[PairRegistration]:  # noqa
             for r, p, m in zip(rows, poses, matches)]
 
 
+def _match_stage_tracks(layout, label: str, sequence: str, frame_pairs: np.ndarray,  # noqa: ANN001
+                        sync_matches: list[np.ndarray], min_ratio: float) -> tuple[list[np.ndarray], int]:
+    """The refine stage's per-pair matches with the match stage's inliers in place of GART's where
+    :func:`stages.refine.track_source.choose_track_matches` takes them; also how many pairs changed."""
+    from stages.refine.track_source import choose_track_matches
+
+    table = read_manifest(layout.pairs(label, "match", sequence), "pairs")
+    table = table.filter(table.column("accepted"))
+    theirs = read_matches(layout.matches(label, "match", sequence), table.column("match_offset").to_numpy(),
+                          table.column("match_count").to_numpy())
+    match_pairs = np.stack([table.column("i").to_numpy(), table.column("j").to_numpy()], axis=1)
+    return choose_track_matches(frame_pairs, sync_matches, match_pairs, theirs, min_ratio)
+
+
 class MatchStep(EstimatorStep):
     name = "match"
     upstream = "features"
@@ -268,6 +282,8 @@ class RefineStep(EstimatorStep):
         inputs = {"sync": manifest_fingerprint(layout.sync_poses(self.label, sequence)),
                   "pairs": manifest_fingerprint(layout.pairs(self.label, "sync", sequence))}
         previous = self._previous_pass(sequence)
+        if self.conf.refine.tracks == "match":
+            inputs["match_pairs"] = manifest_fingerprint(layout.pairs(self.label, "match", sequence))
         if previous is not None:
             inputs["previous_pass"] = manifest_fingerprint(layout.poses(previous, sequence))
 
@@ -287,6 +303,11 @@ class RefineStep(EstimatorStep):
             matches = read_matches(layout.matches(self.label, "sync", sequence), pairs.column("match_offset").to_numpy(),
                                    pairs.column("match_count").to_numpy())
             frame_pairs = np.stack([pairs.column("i").to_numpy(), pairs.column("j").to_numpy()], axis=1)
+            track_note = ""
+            if self.conf.refine.tracks == "match":
+                matches, swapped = _match_stage_tracks(layout, self.label, sequence, frame_pairs, matches,
+                                                       self.conf.refine.tracks_min_ratio)
+                track_note = f"; tracks of {swapped}/{len(matches)} pairs from the match stage"
             intrinsics = np.stack([frames.column(c).to_numpy() for c in ("fx", "fy", "cx", "cy")], axis=1)
             registered = np.array([k != "interpolated" for k in kinds])
             frame_rows = frames.to_pylist()
@@ -346,7 +367,7 @@ class RefineStep(EstimatorStep):
             path = write_manifest("poses", rows, layout.poses(self.label, sequence),
                                   {"fingerprint": fp, "runtime_s": f"{runtime:.3f}"})
             flag = f"; likely failed: {quality['reason']}" if quality["likely_failed"] else ""
-            return UnitResult([quality_path, path], f"refinement {outcome.kept}{choice_note}{flag}")
+            return UnitResult([quality_path, path], f"refinement {outcome.kept}{track_note}{choice_note}{flag}")
 
         return self.make_unit(sequence, inputs, work)
 

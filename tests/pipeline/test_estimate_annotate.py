@@ -3,6 +3,7 @@ sequences get a clear outcome of their own; SIGKILL in any estimator stage, then
 
 from __future__ import annotations
 
+import re
 import shutil
 import signal
 from pathlib import Path
@@ -153,6 +154,20 @@ def test_pairs_the_sync_stage_does_not_match_again_keep_their_matches(dataset: P
     synced = read_manifest(pairs / "sync" / "easy.parquet", "pairs").to_pylist()
     accepted = [r for r in synced if r["accepted"]]
     assert accepted and all(r["match_count"] == matched[r["i"], r["j"]]["match_count"] > 0 for r in accepted)
+    assert _quality(run, "easy")["refinement"] != "none"
+
+
+def test_refine_builds_its_tracks_from_the_match_stage_when_asked(dataset: Path, annotated: tuple[Path, str],
+                                                                   tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    shutil.copytree(annotated[0], run)
+    code, out = cli("annotate", "--dataset", "folder", "--root", dataset, "--run-dir", run, "--sequences", "easy",
+                    "--no-finetune", "--from", "refine", "--until", "refine", "--set", "refine.tracks=match")
+    assert code == 0, out
+    found = re.search(r"tracks of (\d+)/(\d+) pairs from the match stage", out)
+    assert found, out
+    swapped, total = map(int, found.groups())
+    assert 0 < swapped <= total  # GART matched the window's pairs again, so their sets differ
     assert _quality(run, "easy")["refinement"] != "none"
 
 
