@@ -169,6 +169,7 @@ QUALITY = pa.schema(
         pa.field("loops_rejected", pa.int32(), nullable=False),
         pa.field("pairs_dropped_by_sync", pa.int32(), nullable=False),  # inconsistent with the solution
         pa.field("pairs_rejected_by_depth", pa.int32()),  # long pairs their depth maps contradict (sync stage)
+        pa.field("short_pair_breaks", pa.int32()),  # frame boundaries whose every short pair the poses contradict
         pa.field("components", pa.int32(), nullable=False),  # before bridging
         pa.field("frames_interpolated", pa.int32(), nullable=False),
         pa.field("depth_agreement", pa.float64()),  # median dense depth consistency of frames apart (0-1)
@@ -229,7 +230,8 @@ CHECKPOINTS = pa.schema(
 #: Nullable columns added to a kind within the current schema version: files written before read them as
 #: null instead of being refused (a full version bump would make every run directory re-ingest).
 ADDED_COLUMNS: dict[str, frozenset[str]] = {
-    "quality": frozenset({"depth_agreement", "pairs_rejected_by_depth", "poses_from_pass", "depth_residual", "depth_residual_rejected",
+    "quality": frozenset({"depth_agreement", "pairs_rejected_by_depth", "short_pair_breaks", "poses_from_pass",
+                          "depth_residual", "depth_residual_rejected",
                           "pass_choice_signal",
                           "refinement_reason", "calib_offset_m", "calib_offset_deg", "calib_colour_from_depth",
                           "calib_depth_scale", "calib_time_offset_s", "calib_readout_s",

@@ -404,7 +404,7 @@ def calibration_columns(outcome: RefineOutcome, registration: list[float] | None
 
 QUALITY_FROM_SYNC = ("num_frames", "min_pairs", "share_with_min_pairs", "median_residual_m", "median_residual_deg",
                      "loops_proposed", "loops_accepted", "loops_rejected", "pairs_dropped_by_sync",
-                     "pairs_rejected_by_depth", "components", "frames_interpolated")
+                     "pairs_rejected_by_depth", "short_pair_breaks", "components", "frames_interpolated")
 
 
 def estimator_steps(ctx: RunContext, pass_: int = 0) -> list[EstimatorStep]:

@@ -17,6 +17,8 @@ class QualityConfig:
     max_median_residual_deg: float = 2.0
     min_depth_agreement: float = 0.6  # dense depth consistency of frames apart (stages.refine.consistency)
     agreement_gap: int = 10  # frames apart for that check
+    # frame boundaries where the synchronized poses contradict every short pair across (stages.sync.sync)
+    max_short_pair_breaks: int = 0
 
     def judge(self, stats: dict[str, Any]) -> dict[str, Any]:
         """-> {"likely_failed": bool, "reason": str | None} from the sync stage's statistics."""
@@ -38,6 +40,11 @@ class QualityConfig:
             reasons.append("no synchronized pairs")
         elif res_m > self.max_median_residual_m or (res_deg or 0.0) > self.max_median_residual_deg:
             reasons.append(f"median pair residual {res_m * 100:.1f} cm / {res_deg:.1f} deg after sync")
+        breaks = stats.get("short_pair_breaks")
+        if breaks is not None and breaks > self.max_short_pair_breaks:
+            first = stats.get("first_short_pair_break")
+            where = "" if first is None else f" (first: frames {first} | {first + 1})"
+            reasons.append(f"the poses contradict every short pair across {breaks} frame boundaries{where}")
         agreement = stats.get("depth_agreement")
         if agreement is not None and agreement < self.min_depth_agreement:
             reasons.append(f"depth maps agree on only {agreement:.0%} of pixels {self.agreement_gap} frames apart")

@@ -312,6 +312,13 @@ def synchronize_sequence(store: FeatureStore, timestamps: np.ndarray, cameras: n
         count[i] += 1
         count[j] += 1
     confidence = np.where(np.array(kind) == "interpolated", 0.0, np.minimum(1.0, degree))
+    breaks = np.zeros(0, np.int64)
+    if min_span > 0 and len(solution.rotation_residual_deg) == len(graph.pairs):
+        breaks = short_pair_breaks(n, graph.pairs, solution.rotation_residual_deg, solution.translation_residual_m,
+                                   min_span, config.long_max_rotation_deg, config.long_max_translation_m)
+        if len(breaks):
+            log.warning("the synchronized poses contradict every short pair across %d frame boundaries (first: "
+                        "frames %d | %d)", len(breaks), breaks[0], breaks[0] + 1)
     rot = solution.rotation_residual_deg[keep] if keep.any() else np.zeros(0)
     trans = solution.translation_residual_m[keep] if keep.any() else np.zeros(0)
     loop_kinds = {"loop", "retrieval"}
@@ -331,8 +338,33 @@ def synchronize_sequence(store: FeatureStore, timestamps: np.ndarray, cameras: n
         "short_pair_depth_agreement": reference,
         "components": int(solution.components),
         "frames_interpolated": int(sum(k == "interpolated" for k in kind)),
+        "short_pair_breaks": int(len(breaks)) if min_span > 0 else None,
+        "first_short_pair_break": int(breaks[0]) if len(breaks) else None,
     }
     return SyncOutcome(poses, kind, confidence, regs, kinds, stats)
+
+
+def short_pair_breaks(num_frames: int, pairs: np.ndarray, rotation_deg: np.ndarray, translation_m: np.ndarray,
+                      max_span: int, max_deg: float, max_m: float) -> np.ndarray:
+    """Frame boundaries k (between frames k and k + 1) that accepted pairs at most ``max_span`` apart cross, none of
+    which agrees with the poses within ``max_deg`` / ``max_m`` (their residuals against the final solution): the
+    trajectory breaks there against the video's own neighbouring frames. A stretch turned by consistent wrong long
+    pairs shows as two such breaks (sparse_easy before the verified pairs' rotation bound: 62 cm ATE, every other
+    check passed).
+
+    pairs [E x 2] (i < j), rotation_deg / translation_m [E] -> [B] int64 boundaries"""
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    lo, hi = pairs.min(axis=1), pairs.max(axis=1)
+    short = (hi - lo <= max_span) & (hi > lo)
+    agrees = short & (np.asarray(rotation_deg) <= max_deg) & (np.asarray(translation_m) <= max_m)
+    crossed = np.zeros(num_frames + 1, np.int64)
+    agreeing = np.zeros(num_frames + 1, np.int64)
+    np.add.at(crossed, lo[short], 1)
+    np.add.at(crossed, hi[short], -1)
+    np.add.at(agreeing, lo[agrees], 1)
+    np.add.at(agreeing, hi[agrees], -1)
+    crossed, agreeing = np.cumsum(crossed)[:num_frames - 1], np.cumsum(agreeing)[:num_frames - 1]
+    return np.flatnonzero((crossed > 0) & (agreeing == 0)).astype(np.int64)
 
 
 def fill_unregistered(solution: Solution, timestamps: np.ndarray) -> tuple[np.ndarray, list[str]]:

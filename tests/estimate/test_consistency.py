@@ -48,9 +48,19 @@ def test_a_quality_manifest_from_before_the_check_reads_it_as_null(tmp_path: Pat
     import pyarrow.parquet as pq
 
     table = pq.read_table(path)
-    added = ["depth_agreement", "pairs_rejected_by_depth", "poses_from_pass", "depth_residual",
+    added = ["depth_agreement", "pairs_rejected_by_depth", "short_pair_breaks", "poses_from_pass", "depth_residual",
              "depth_residual_rejected"]
     old = table.drop_columns(added).replace_schema_metadata(table.schema.metadata)
     pq.write_table(old, path)
     back = read_manifest(path, "quality")
     assert all(back.column(c).to_pylist() == [None] for c in added) and back.column_names == schema.names
+
+
+def test_the_verdict_flags_poses_that_break_against_the_short_pairs() -> None:
+    stats = {"num_frames": 150, "min_pairs": 2, "share_with_min_pairs": 1.0, "frames_interpolated": 0,
+             "components": 1, "median_residual_m": 0.004, "median_residual_deg": 0.07, "depth_agreement": 0.999}
+    config = QualityConfig()
+    assert not config.judge({**stats, "short_pair_breaks": 0})["likely_failed"]
+    assert not config.judge({**stats, "short_pair_breaks": None})["likely_failed"]  # a run from before the check
+    verdict = config.judge({**stats, "short_pair_breaks": 2, "first_short_pair_break": 31})
+    assert verdict["likely_failed"] and "across 2 frame boundaries (first: frames 31 | 32)" in verdict["reason"]

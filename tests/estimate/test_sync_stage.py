@@ -209,3 +209,27 @@ def test_frames_whose_only_pairs_have_zero_confidence_are_left_to_interpolation(
     solution = solve(8, graph, SyncStageConfig())
     assert solution.registered[:7].all() and not solution.registered[7] and solution.components == 1
     assert _aligned_error(solution.world_from_cam, truth, list(range(7))) < 1e-6
+
+
+def test_a_stretch_turned_against_its_neighbouring_frames_shows_as_two_breaks() -> None:
+    """sparse_easy before the verified pairs' rotation bound: frames 32-101 turned by 90 deg (62 cm ATE) while
+    the median residual, the depth agreement and every other quality check passed."""
+    from stages.sync.sync import short_pair_breaks
+
+    n = 40
+    truth = random_walk_poses(n, torch.Generator().manual_seed(5), step_deg=2.0, step_m=0.03).numpy()
+    turn = np.eye(4)
+    turn[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    wrong = truth.copy()
+    wrong[12:30] = turn @ truth[12:30]
+    pairs = np.array([(i, j) for i in range(n) for j in range(i + 1, min(n, i + 4))] + [(0, 35), (5, 20)])
+
+    def breaks(poses: np.ndarray, edges: np.ndarray) -> list[int]:
+        edges_t = torch.from_numpy(edges)
+        measured = relative_transforms(torch.from_numpy(truth), edges_t)
+        rot, trans = (v.numpy() for v in syncmatch.pair_residuals(torch.from_numpy(poses), edges_t, measured))
+        return short_pair_breaks(n, edges, rot, trans, 4, 10.0, 0.3).tolist()
+
+    assert breaks(truth, pairs) == [] and breaks(wrong, pairs) == [11, 29]
+    # a boundary no short pair crosses (a covered lens) is not a break: the components check covers it
+    assert breaks(truth, pairs[(pairs[:, 0] >= 20) | (pairs[:, 1] <= 17)]) == []
