@@ -180,18 +180,14 @@ def _registrations(table, matches_path: Path) -> list[PairRegistration]:  # noqa
             for r, p, m in zip(rows, poses, matches)]
 
 
-def _match_stage_tracks(layout, label: str, sequence: str, frame_pairs: np.ndarray,  # noqa: ANN001
-                        sync_matches: list[np.ndarray], min_ratio: float) -> tuple[list[np.ndarray], int]:
-    """The refine stage's per-pair matches with the match stage's inliers in place of GART's where
-    :func:`stages.refine.track_source.choose_track_matches` takes them; also how many pairs changed."""
-    from stages.refine.track_source import choose_track_matches
-
-    table = read_manifest(layout.pairs(label, "match", sequence), "pairs")
+def _accepted_pairs(layout, label: str, stage: str, sequence: str  # noqa: ANN001
+                    ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """A stage's accepted pairs of a sequence: ([P x 2] frame indices, their [M_p x 2] inlier matches)."""
+    table = read_manifest(layout.pairs(label, stage, sequence), "pairs")
     table = table.filter(table.column("accepted"))
-    theirs = read_matches(layout.matches(label, "match", sequence), table.column("match_offset").to_numpy(),
-                          table.column("match_count").to_numpy())
-    match_pairs = np.stack([table.column("i").to_numpy(), table.column("j").to_numpy()], axis=1)
-    return choose_track_matches(frame_pairs, sync_matches, match_pairs, theirs, min_ratio)
+    matches = read_matches(layout.matches(label, stage, sequence), table.column("match_offset").to_numpy(),
+                           table.column("match_count").to_numpy())
+    return np.stack([table.column("i").to_numpy(), table.column("j").to_numpy()], axis=1), matches
 
 
 class MatchStep(EstimatorStep):
@@ -298,15 +294,14 @@ class RefineStep(EstimatorStep):
             synced = read_manifest(layout.sync_poses(self.label, sequence), "poses")
             poses, _ = column_to_matrices(synced.column("world_from_cam"))
             kinds = synced.column("pose_kind").to_pylist()
-            pairs = read_manifest(layout.pairs(self.label, "sync", sequence), "pairs")
-            pairs = pairs.filter(pairs.column("accepted"))
-            matches = read_matches(layout.matches(self.label, "sync", sequence), pairs.column("match_offset").to_numpy(),
-                                   pairs.column("match_count").to_numpy())
-            frame_pairs = np.stack([pairs.column("i").to_numpy(), pairs.column("j").to_numpy()], axis=1)
+            frame_pairs, matches = _accepted_pairs(layout, self.label, "sync", sequence)
             track_note = ""
             if self.conf.refine.tracks == "match":
-                matches, swapped = _match_stage_tracks(layout, self.label, sequence, frame_pairs, matches,
-                                                       self.conf.refine.tracks_min_ratio)
+                from stages.refine.track_source import choose_track_matches
+
+                matches, swapped = choose_track_matches(frame_pairs, matches,
+                                                        *_accepted_pairs(layout, self.label, "match", sequence),
+                                                        self.conf.refine.tracks_min_ratio)
                 track_note = f"; tracks of {swapped}/{len(matches)} pairs from the match stage"
             intrinsics = np.stack([frames.column(c).to_numpy() for c in ("fx", "fy", "cx", "cy")], axis=1)
             registered = np.array([k != "interpolated" for k in kinds])

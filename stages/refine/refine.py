@@ -22,6 +22,7 @@ from stages.common.errors import InputError
 from stages.common.feature_store import FeatureStore
 from stages.common.poses import interpolate_missing
 from stages.common.rgbd import Camera, load_depth
+from stages.evaluate.metrics import rotation_angle
 
 from .bundle import ReadoutNotSeen, ReadoutProbe, bundle_adjust
 from .config import RefineConfig  # defined there (no scipy); re-exported
@@ -55,8 +56,7 @@ class RefineOutcome:
 def _step_change(step_before: np.ndarray, step_after: np.ndarray) -> tuple[float, float]:
     """(metres, degrees) between two relative poses [4 x 4]."""
     moved = float(np.linalg.norm(step_after[:3, 3] - step_before[:3, 3]))
-    cos = (np.trace(step_before[:3, :3].T @ step_after[:3, :3]) - 1.0) / 2.0
-    return moved, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return moved, float(np.degrees(rotation_angle((step_before[:3, :3].T @ step_after[:3, :3])[None])[0]))
 
 
 def odometry_steps(factors: PoseFactors | None) -> dict[tuple[int, int], list[np.ndarray]]:
@@ -65,8 +65,7 @@ def odometry_steps(factors: PoseFactors | None) -> dict[tuple[int, int], list[np
     steps: dict[tuple[int, int], list[np.ndarray]] = {}
     if factors is None:
         return steps
-    far = list(zip(*factors.far)) if factors.far else [(), (), ()]
-    for a, b, m in zip([*factors.a, *far[0]], [*factors.b, *far[1]], [*factors.cam_b_from_cam_a, *far[2]]):
+    for a, b, m in [*zip(factors.a, factors.b, factors.cam_b_from_cam_a), *factors.far]:
         a, b = int(a), int(b)
         if a < b:
             steps.setdefault((a, b), []).append(np.linalg.inv(m))
