@@ -452,6 +452,11 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig,
         if problem.shutter is not None and problem.shutter.timestamps is not None:
             problem.update_velocity(x)
             cost = problem.cost(x, config)
+        for _ in range(config.point_passes):
+            x, lower = _point_pass(problem, config, x)
+            if not lower:
+                break
+            cost = problem.cost(x, config)
         if probe is not None and it == probe[0]:
             shift = probe[1](problem.readout)
             if shift < probe[2]:
@@ -463,6 +468,39 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig,
             reason = "step_tolerance"
             break
     return x, it, reason
+
+
+def _point_costs(problem: _WindowProblem, config: BundleConfig, res: np.ndarray) -> np.ndarray:
+    """[T] each track point's share of the robust cost (its observations' terms) at residuals res [O x 3]."""
+    rho, _ = _rho(_block_norms(res), config.loss, config.loss_scale)
+    per_obs = (rho[:, 0] + np.where(problem.has_depth, rho[:, 1], 0.0)) * problem.weight
+    return 0.5 * np.bincount(problem.obs_point, per_obs, minlength=problem.num_points)
+
+
+def _point_pass(problem: _WindowProblem, config: BundleConfig, x: np.ndarray) -> tuple[np.ndarray, bool]:
+    """One pass over the track points with the poses held: each point's IRLS Gauss-Newton step (3 x 3 normal
+    equations, lightly damped), kept for the points whose own cost it lowers (the poses' factors do not depend
+    on the points, so the total falls by the sum). -> (x, whether any point moved)."""
+    T, pt = problem.num_points, problem.obs_point
+    res, _, J_point = problem.blocks(x)
+    _, w2 = _rho(_block_norms(res), config.loss, config.loss_scale)
+    w2 = w2 * problem.weight[:, None]
+    w = np.stack([w2[:, 0], w2[:, 0], w2[:, 1]], 1)[:, :, None]
+    WJl = w * J_point
+    Hll = sum_blocks(np.swapaxes(J_point, 1, 2) @ WJl, pt, T)  # [T x 3 x 3]
+    gl = sum_blocks((np.swapaxes(WJl, 1, 2) @ res[:, :, None])[:, :, 0], pt, T)  # [T x 3]
+    Hll[:, [0, 1, 2], [0, 1, 2]] += 1e-6 * np.maximum(np.einsum("tii->ti", Hll), 1e-9)
+    dl = -np.linalg.solve(Hll, gl[:, :, None])[:, :, 0]
+    before = _point_costs(problem, config, res)
+    x_try = x.copy()
+    x_try[6 * problem.num_free:] += dl.ravel()
+    after = _point_costs(problem, config, problem.evaluate(x_try))
+    better = after < before
+    if not better.any():
+        return x, False
+    out = x.copy()
+    out[6 * problem.num_free:] += (dl * better[:, None]).ravel()
+    return out, True
 
 
 def _add_factor_terms(problem: _WindowProblem, x: np.ndarray, config: BundleConfig, Hpp: np.ndarray,

@@ -29,6 +29,9 @@ class BundleConfig:
     function_tolerance: float = 1e-6  # stop when an accepted step lowers the cost by less than this fraction
     factor_loss_scale: float = 3.0  # where the robust loss bends for relative-pose factors (whitened norm)
     frame_sigma_px: float = 0.0  # an error shared by all of a frame's keypoints (0: none; see the docstring)
+    # Point passes after each accepted LM step: every track point re-solved with the poses held (its own damped
+    # Gauss-Newton step, kept where it lowers that point's cost), like Ceres' inner iterations (0: none).
+    point_passes: int = 0
 
     def __post_init__(self) -> None:
         if self.window < 2:
@@ -43,6 +46,8 @@ class BundleConfig:
             raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
         if self.frame_sigma_px < 0:
             raise ValueError(f"frame_sigma_px must be >= 0, got {self.frame_sigma_px}")
+        if self.point_passes < 0:
+            raise ValueError(f"point_passes must be >= 0, got {self.point_passes}")
         if self.loss_scale <= 0 or self.max_iterations < 1 or self.min_track_length < 2:
             raise ValueError("loss_scale must be > 0, max_iterations >= 1, min_track_length >= 2")
 

@@ -267,6 +267,24 @@ def test_scipy_solver_reaches_the_same_optimum() -> None:
     assert rot.max() < 2e-3 and pos.max() < 2e-5, (rot.max(), pos.max())
 
 
+def test_point_passes_speed_up_a_robust_loss_near_its_bend() -> None:
+    """With keypoints trusted to about their noise (Cauchy bending at 1 sigma, the refine stage's setting) most
+    residuals sit at the loss's bend, where the IRLS model overrates the curvature and LM creeps (the actual
+    decrease runs at 1.5-2x the predicted one). Re-solving the points with the poses held after each step gets
+    in 4 iterations most of what plain LM gets in 30, and never raises the cost."""
+    scene = make_scene(n=24, num_points=4000, pixel_noise=0.4, seed=3)
+    initial = _scaled(perturb(scene.world_from_cam, seed=4, deg=(0.2, 0.5), cm=(0.5, 1.0)), 0.97)
+
+    def final_cost(iterations: int, passes: int) -> float:
+        return bundle_adjust(initial, scene.intrinsics, scene.tracks, scene.pixels, scene.depths,
+                             config=BundleConfig(loss="cauchy", loss_scale=1.0, pixel_sigma=0.3, window=200,
+                                                 max_iterations=iterations, point_passes=passes)).final_cost
+
+    plain, passes, converged = final_cost(4, 0), final_cost(4, 2), final_cost(30, 0)
+    assert passes < plain, (passes, plain)
+    assert passes - converged < 0.5 * (plain - converged), (plain, passes, converged)
+
+
 def test_tracks_from_pairwise_matches_feed_the_bundle_adjustment() -> None:
     """The intended use: pairwise matches of window pairs -> build_tracks -> bundle_adjust."""
     scene = make_scene(n=20, num_points=4000, seed=8)
