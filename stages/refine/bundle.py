@@ -116,6 +116,9 @@ class BundleResult:
     num_windows: int = 0
     iterations: int = 0  # summed over windows
     readout_s: float | None = None  # the rolling shutter's readout estimate (None: no rolling shutter modelled)
+    # [len(tracks)] each observation's reprojection error (px) at the end of the last window that used it
+    # (NaN: used by none), in the order of the tracks given
+    pixel_error_px: np.ndarray | None = None
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -631,6 +634,7 @@ def bundle_adjust(
         starts.append(starts[-1] + stride)
 
     used_obs = np.zeros(len(order), dtype=bool)
+    pixel_error = np.full(len(tracks), np.nan)
     used_tracks = np.zeros(max(tracks.num_tracks, 1), dtype=bool)
     initial_cost = final_cost = 0.0
     num_windows = total_iterations = 0
@@ -658,7 +662,8 @@ def bundle_adjust(
         done[s:e] = True
         if window is None:
             continue
-        new_poses, free, obs_used, track_ids, cost0, cost1, iterations, readout = window
+        new_poses, free, obs_used, track_ids, cost0, cost1, iterations, readout, pixel_px = window
+        pixel_error[order[lo:hi][obs_used]] = pixel_px[obs_used]
         if shutter is not None:
             shutter = shutter.with_readout(readout)
         cam_from_world[s:e] = new_poses
@@ -682,6 +687,7 @@ def bundle_adjust(
         num_windows=num_windows,
         iterations=total_iterations,
         readout_s=None if shutter is None else float(shutter.readout_s),
+        pixel_error_px=pixel_error,
     )
     logger.info(
         "bundle_adjust: %d frames, %d windows, %d observations, %d tracks, cost %.4g -> %.4g in %.2f s%s",
@@ -757,7 +763,9 @@ def _solve_window(s, e, held, frame, track, uv, z, cam_from_world, intrinsics, c
         "window [%d, %d): %d free frames, %d obs, %d tracks, cost %.4g -> %.4g (%d iterations, %s)",
         s, e, int(free.sum()), int(keep.sum()), len(ids), cost0, cost1, iterations, reason,
     )  # fmt: skip
-    return problem.poses(x), free, keep, ids, cost0, cost1, iterations, problem.readout
+    pixel_px = np.full(len(frame), np.nan)
+    pixel_px[keep] = np.linalg.norm(problem.evaluate(x)[:, :2], axis=1) * config.pixel_sigma
+    return problem.poses(x), free, keep, ids, cost0, cost1, iterations, problem.readout, pixel_px
 
 
 def _initial_points(point_of, num_points, uv, z, k, world_from_cam):

@@ -183,6 +183,14 @@ class RefineConfig:
     # the step is within those bounds of the refined step and nearer to it than to the synchronized one
     # (real_fast_motion: the two steps refused moved 7.7 and 9.4 cm, each towards the truth, 6.3 -> 2.5 cm)
     step_witness: bool = True
+    # Observations whose reprojection error after the bundle adjustment exceeds this many pixels are left out
+    # and the bundle adjustment runs again from its poses, as COLMAP filters its observations (0: never). The
+    # Cauchy loss down-weights them but does not silence them, and on the suite they pulled the cameras towards
+    # less motion (a trajectory 0.3-0.6% small; docs/refinement.md, "Observations far from their points").
+    outlier_px: float = 1.0
+    # ... and at least this many times the median reprojection error of the observations (0: the pixels alone),
+    # so that a sequence whose keypoints are all less precise does not lose most of them (low_texture: 46%)
+    outlier_median_ratio: float = 4.0
     seed: int = 0
     # The dense joint refinement (stages.refine.joint) as a third candidate; kept only when it passes the
     # step guard, does not raise the depth-free held-aside error by more than joint_pixel_tolerance (relative)

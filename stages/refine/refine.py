@@ -24,7 +24,7 @@ from stages.common.poses import interpolate_missing
 from stages.common.rgbd import Camera, load_depth
 from stages.evaluate.metrics import rotation_angle
 
-from .bundle import ReadoutNotSeen, ReadoutProbe, bundle_adjust
+from .bundle import BundleResult, ReadoutNotSeen, ReadoutProbe, bundle_adjust
 from .config import RefineConfig  # defined there (no scipy); re-exported
 from .consistency import pair_residuals
 from .factor_timing import estimate_time_offset, time_aligned
@@ -34,7 +34,7 @@ from .odometry import dense_odometry
 from .pose_factors import PoseFactors
 from .rolling_shutter import RollingShutter, body_velocity
 from .shared_error import shared_keypoint_error
-from .tracks import build_tracks
+from .tracks import Tracks, build_tracks
 
 log = logging.getLogger("syncpose.refine")
 
@@ -214,6 +214,8 @@ def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train,
     if result is None:  # a shutter too small to matter: the plain bundle adjustment, as before
         result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=config.bundle,
                                pose_factors=factors)
+    if config.outlier_px > 0:
+        result = _without_outliers(result, intrinsics, train, pixels, depths, fixed, config, factors, shutter)
     refined = result.world_from_cam
     if not np.isfinite(refined[registered]).all():
         log.warning("bundle adjustment produced non-finite poses; kept the synchronized ones")
@@ -244,6 +246,32 @@ def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train,
     return RefineOutcome(refined if keep else world_from_cam, "bundle" if keep else "none", gain,
                          float(before[first]), float(after[first]), why, readout_s=result.readout_s if keep else None,
                          readout_estimate_s=result.readout_s)
+
+
+def _without_outliers(result: BundleResult, intrinsics: np.ndarray, train: Tracks, pixels, depths, fixed,  # noqa: ANN001
+                      config: RefineConfig, factors=None, shutter=None) -> BundleResult:  # noqa: ANN001
+    """The bundle adjustment again, from ``result``'s poses, without the observations of ``train`` that it left
+    farther from their points than ``config.outlier_px`` and ``config.outlier_median_ratio`` times the median
+    (tracks left with one observation go too); ``result`` itself where there are none. The readout it estimated
+    (if any) is held."""
+    error = result.pixel_error_px
+    if error is None or not np.isfinite(error).any():
+        return result
+    threshold = max(config.outlier_px, config.outlier_median_ratio * float(np.nanmedian(error)))
+    bad = np.isfinite(error) & (error > threshold)
+    if not bad.any():
+        return result
+    kept = Tracks(train.frame[~bad], train.keypoint[~bad], train.track[~bad], train.num_tracks)
+    kept = kept.select(kept.lengths() >= 2)
+    seen = None
+    if shutter is not None and result.readout_s is not None:
+        seen = dataclasses.replace(shutter.with_readout(result.readout_s), estimate=False)
+    again = bundle_adjust(result.world_from_cam, intrinsics, kept, pixels, depths, fixed=fixed, config=config.bundle,
+                          pose_factors=factors, shutter=seen)
+    log.info("bundle adjustment: %d of %d observations more than %.2f px from their points left out (%d of %d "
+             "tracks kept), adjusted again in %.1f s", int(bad.sum()), int(np.isfinite(error).sum()),
+             threshold, kept.num_tracks, train.num_tracks, again.seconds)
+    return dataclasses.replace(again, readout_s=result.readout_s, seconds=result.seconds + again.seconds)
 
 
 def _depth_timestamps(frames: list[dict[str, Any]]) -> np.ndarray:

@@ -1,0 +1,83 @@
+"""The bundle adjustment's per-observation reprojection errors, and the refine stage's second bundle adjustment
+without the observations they show to be wrong (``refine.outlier_px``)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from stages.refine import BundleConfig, bundle_adjust
+from stages.refine.config import RefineConfig
+from stages.refine.refine import _without_outliers
+
+from .test_bundle import ate_rmse, make_scene, perturb
+
+
+def _scene_with_outliers(seed: int = 2):
+    """A room scene whose keypoints are trusted to 0.3 px with a Cauchy loss (the refine stage's bundle), where 25%
+    of the observations lag: each is moved back by 15-30% of its track's image motion since the previous frame
+    (wrong associations with a feature nearer where the point was, which pull the cameras towards less motion;
+    the robust loss down-weights them but does not silence them)."""
+    scene = make_scene(n=30, seed=seed, pixel_noise=0.3)
+    rng = np.random.default_rng(seed + 10)
+    t = scene.tracks
+    order = np.lexsort((t.frame, t.track))
+    row = scene.offsets[t.frame[order]] + t.keypoint[order]
+    follows = (t.track[order][1:] == t.track[order][:-1]) & (t.frame[order][1:] == t.frame[order][:-1] + 1)
+    lag = np.flatnonzero(follows & (rng.random(len(follows)) < 0.25))
+    motion = scene.uv[row[lag + 1]] - scene.uv[row[lag]]
+    scene.uv[row[lag + 1]] -= motion * rng.uniform(0.15, 0.3, (len(lag), 1))
+    wrong = np.zeros(len(scene.uv), dtype=bool)
+    wrong[row[lag + 1]] = True
+    return scene, wrong
+
+
+def _config() -> RefineConfig:
+    return RefineConfig(bundle=BundleConfig(window=200, overlap=50, loss="cauchy", pixel_sigma=0.3, loss_scale=1.0,
+                                            max_iterations=8), outlier_px=1.0,
+                        outlier_median_ratio=0.0)
+
+
+def test_reprojection_errors_single_out_the_wrong_observations() -> None:
+    scene, wrong = _scene_with_outliers()
+    start = perturb(scene.world_from_cam, seed=3, deg=(0.2, 0.4), cm=(0.5, 1.0))
+    result = bundle_adjust(start, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, config=_config().bundle)
+    error = result.pixel_error_px
+    assert error.shape == (len(scene.tracks),)
+    moved = wrong[scene.offsets[scene.tracks.frame] + scene.tracks.keypoint]
+    used = np.isfinite(error)
+    assert used.mean() > 0.95
+    assert np.median(error[used & moved]) > 2.0, np.median(error[used & moved])
+    assert np.percentile(error[used & ~moved], 95) < 1.0, np.percentile(error[used & ~moved], 95)
+
+
+def test_a_second_bundle_adjustment_without_them_is_more_accurate() -> None:
+    scene, _ = _scene_with_outliers()
+    start = perturb(scene.world_from_cam, seed=3, deg=(0.2, 0.4), cm=(0.5, 1.0))
+    config = _config()
+    first = bundle_adjust(start, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, config=config.bundle)
+    second = _without_outliers(first, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None, config)
+    assert second is not first and second.num_observations < first.num_observations
+    before, _ = ate_rmse(first.world_from_cam, scene.world_from_cam)
+    after, _ = ate_rmse(second.world_from_cam, scene.world_from_cam)
+    assert after < 0.9 * before, (before, after)
+    # nothing beyond the threshold: the first result is returned as it is
+    clean = make_scene(n=30, seed=4, pixel_noise=0.1)
+    plain = bundle_adjust(clean.world_from_cam, clean.intrinsics, clean.tracks, clean.pixels, clean.depths,
+                          config=config.bundle)
+    assert _without_outliers(plain, clean.intrinsics, clean.tracks, clean.pixels, clean.depths, None, config) is plain
+
+
+def test_the_threshold_follows_the_median_error() -> None:
+    """With ``outlier_median_ratio`` the threshold is at least that many times the median reprojection error: a
+    sequence whose keypoints are all less precise keeps them (here: 2.5 px of noise against a 1 px threshold)."""
+    scene = make_scene(n=20, seed=6, pixel_noise=2.5)
+    config = _config()
+    result = bundle_adjust(scene.world_from_cam, scene.intrinsics, scene.tracks, scene.pixels, scene.depths,
+                           config=config.bundle)
+    assert _without_outliers(result, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None,
+                             config) is not result  # the pixels alone: most of the observations go
+    relative = dataclasses.replace(config, outlier_median_ratio=6.0)
+    assert _without_outliers(result, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None,
+                             relative) is result
