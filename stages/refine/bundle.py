@@ -396,16 +396,12 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig,
         res, J_pose, J_point = problem.blocks(x)
         if readout:
             J_pose = np.concatenate([J_pose, problem.readout_jacobian(x)[:, :, None]], 2)  # [O x 3 x 7]
-        _, w2 = _rho(_block_norms(res), config.loss, config.loss_scale)
-        w2 = w2 * problem.weight[:, None]
-        w = np.stack([w2[:, 0], w2[:, 0], w2[:, 1]], 1)[:, :, None]  # [O x 3 x 1] row weights
-        WJp, WJl = w * J_pose, w * J_point
-        WJp_T = np.swapaxes(WJp[fo], 1, 2)  # batched matrix products: several times faster than einsum here
+        w = _row_weights(problem, config, res)
+        WJp_T = np.swapaxes((w * J_pose)[fo], 1, 2)  # batched matrix products: several times faster than einsum
         Hpp_o = WJp_T @ J_pose[fo]  # [O' x k x k]
         Hpl_o = WJp_T @ J_point[fo]  # [O' x k x 3]
-        Hll = sum_blocks(np.swapaxes(J_point, 1, 2) @ WJl, pt, T)  # [T x 3 x 3]
         g_o = (WJp_T @ res[fo][:, :, None])[:, :, 0]  # [O' x k]
-        gl = sum_blocks((np.swapaxes(WJl, 1, 2) @ res[:, :, None])[:, :, 0], pt, T)  # [T x 3]
+        Hll, gl = _point_normal_equations(problem, res, J_point, w)
         of = problem.obs_free[fo]
         gp = sum_blocks(g_o[of, :6], f_idx[fo][of], nf).ravel()  # [6F]
         Hpp = scipy.linalg.block_diag(*sum_blocks(Hpp_o[of, :6, :6], f_idx[fo][of], nf)) if nf else np.zeros((0, 0))
@@ -473,6 +469,25 @@ def _levenberg_marquardt(problem: _WindowProblem, config: BundleConfig,
     return x, it, reason
 
 
+def _row_weights(problem: _WindowProblem, config: BundleConfig, res: np.ndarray) -> np.ndarray:
+    """[O x 3 x 1] IRLS weights of the residual rows (u, v, z) at residuals res [O x 3]: rho' of each block times
+    the observation's weight."""
+    _, w2 = _rho(_block_norms(res), config.loss, config.loss_scale)
+    w2 = w2 * problem.weight[:, None]
+    return np.stack([w2[:, 0], w2[:, 0], w2[:, 1]], 1)[:, :, None]
+
+
+def _point_normal_equations(problem: _WindowProblem, res: np.ndarray, J_point: np.ndarray, w: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """The track points' own normal equations: (Hll [T x 3 x 3], gl [T x 3]) from residuals res [O x 3], their
+    point Jacobians J_point [O x 3 x 3] and row weights w [O x 3 x 1]."""
+    T, pt = problem.num_points, problem.obs_point
+    WJl = w * J_point
+    Hll = sum_blocks(np.swapaxes(J_point, 1, 2) @ WJl, pt, T)
+    gl = sum_blocks((np.swapaxes(WJl, 1, 2) @ res[:, :, None])[:, :, 0], pt, T)
+    return Hll, gl
+
+
 def _point_costs(problem: _WindowProblem, config: BundleConfig, res: np.ndarray) -> np.ndarray:
     """[T] each track point's share of the robust cost (its observations' terms) at residuals res [O x 3]."""
     rho, _ = _rho(_block_norms(res), config.loss, config.loss_scale)
@@ -484,14 +499,8 @@ def _point_pass(problem: _WindowProblem, config: BundleConfig, x: np.ndarray) ->
     """One pass over the track points with the poses held: each point's IRLS Gauss-Newton step (3 x 3 normal
     equations, lightly damped), kept for the points whose own cost it lowers (the poses' factors do not depend
     on the points, so the total falls by the sum). -> (x, whether any point moved)."""
-    T, pt = problem.num_points, problem.obs_point
     res, _, J_point = problem.blocks(x)
-    _, w2 = _rho(_block_norms(res), config.loss, config.loss_scale)
-    w2 = w2 * problem.weight[:, None]
-    w = np.stack([w2[:, 0], w2[:, 0], w2[:, 1]], 1)[:, :, None]
-    WJl = w * J_point
-    Hll = sum_blocks(np.swapaxes(J_point, 1, 2) @ WJl, pt, T)  # [T x 3 x 3]
-    gl = sum_blocks((np.swapaxes(WJl, 1, 2) @ res[:, :, None])[:, :, 0], pt, T)  # [T x 3]
+    Hll, gl = _point_normal_equations(problem, res, J_point, _row_weights(problem, config, res))
     Hll[:, [0, 1, 2], [0, 1, 2]] += 1e-6 * np.maximum(np.einsum("tii->ti", Hll), 1e-9)
     dl = -np.linalg.solve(Hll, gl[:, :, None])[:, :, 0]
     before = _point_costs(problem, config, res)

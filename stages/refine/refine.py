@@ -255,10 +255,11 @@ def _without_outliers(result: BundleResult, intrinsics: np.ndarray, train: Track
     (tracks left with one observation go too); ``result`` itself where there are none. The readout it estimated
     (if any) is held."""
     error = result.pixel_error_px
-    if error is None or not np.isfinite(error).any():
+    used = np.zeros(len(train), bool) if error is None else np.isfinite(error)
+    if not used.any():
         return result
-    threshold = max(config.outlier_px, config.outlier_median_ratio * float(np.nanmedian(error)))
-    bad = np.isfinite(error) & (error > threshold)
+    threshold = max(config.outlier_px, config.outlier_median_ratio * float(np.median(error[used])))
+    bad = used & (error > threshold)
     if not bad.any():
         return result
     kept = Tracks(train.frame[~bad], train.keypoint[~bad], train.track[~bad], train.num_tracks)
@@ -269,7 +270,7 @@ def _without_outliers(result: BundleResult, intrinsics: np.ndarray, train: Track
     again = bundle_adjust(result.world_from_cam, intrinsics, kept, pixels, depths, fixed=fixed, config=config.bundle,
                           pose_factors=factors, shutter=seen)
     log.info("bundle adjustment: %d of %d observations more than %.2f px from their points left out (%d of %d "
-             "tracks kept), adjusted again in %.1f s", int(bad.sum()), int(np.isfinite(error).sum()),
+             "tracks kept), adjusted again in %.1f s", int(bad.sum()), int(used.sum()),
              threshold, kept.num_tracks, train.num_tracks, again.seconds)
     return dataclasses.replace(again, readout_s=result.readout_s, seconds=result.seconds + again.seconds)
 

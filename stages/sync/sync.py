@@ -357,13 +357,15 @@ def short_pair_breaks(num_frames: int, pairs: np.ndarray, rotation_deg: np.ndarr
     lo, hi = pairs.min(axis=1), pairs.max(axis=1)
     short = (hi - lo <= max_span) & (hi > lo)
     agrees = short & (np.asarray(rotation_deg) <= max_deg) & (np.asarray(translation_m) <= max_m)
-    crossed = np.zeros(num_frames + 1, np.int64)
-    agreeing = np.zeros(num_frames + 1, np.int64)
-    np.add.at(crossed, lo[short], 1)
-    np.add.at(crossed, hi[short], -1)
-    np.add.at(agreeing, lo[agrees], 1)
-    np.add.at(agreeing, hi[agrees], -1)
-    crossed, agreeing = np.cumsum(crossed)[:num_frames - 1], np.cumsum(agreeing)[:num_frames - 1]
+
+    def crossing(mask: np.ndarray) -> np.ndarray:
+        """[N - 1] how many of the pairs in mask cross each boundary."""
+        change = np.zeros(num_frames + 1, np.int64)
+        np.add.at(change, lo[mask], 1)
+        np.add.at(change, hi[mask], -1)
+        return np.cumsum(change)[:num_frames - 1]
+
+    crossed, agreeing = crossing(short), crossing(agrees)
     return np.flatnonzero((crossed > 0) & (agreeing == 0)).astype(np.int64)
 
 
