@@ -722,7 +722,7 @@ def _solve_window(s, e, held, frame, track, uv, z, cam_from_world, intrinsics, c
                   factors: PoseFactors | None = None, shutter: RollingShutter | None = None, probe=None):
     """Optimise frames [s, e) (``held`` [e-s] bool frames fixed) on the observations given (all inside
     the window). Returns (cam_from_world [e-s x 4 x 4], free [e-s] bool, used [O] bool, track ids used, initial cost,
-    final cost, iterations, readout), or None when nothing in the window can be optimised."""
+    final cost, iterations, readout, reprojection error [O] px), or None when nothing in the window can be optimised."""
     local = frame - s
     k = intrinsics[frame]
     poses = cam_from_world[s:e]

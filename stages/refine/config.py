@@ -191,6 +191,10 @@ class RefineConfig:
     # ... and at least this many times the median reprojection error of the observations (0: the pixels alone),
     # so that a sequence whose keypoints are all less precise does not lose most of them (low_texture: 46%)
     outlier_median_ratio: float = 4.0
+    # The shared-error and the dense joint candidates adjust only the tracks the filter kept too (False: all of
+    # them). On the suite and TUM: TUM 0.995 -> 0.934 cm, real_fast_motion 3.558 -> 3.493, the rest the same
+    # within 0.5% (docs/refinement.md, "The other candidates without them").
+    filtered_tracks_everywhere: bool = True
     seed: int = 0
     # The dense joint refinement (stages.refine.joint) as a third candidate; kept only when it passes the
     # step guard, does not raise the depth-free held-aside error by more than joint_pixel_tolerance (relative)

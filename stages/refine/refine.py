@@ -156,8 +156,10 @@ def refine_sequence(store: FeatureStore, timestamps: np.ndarray, intrinsics: np.
         if config.odometry.time_align:
             factors = time_aligned(factors, world_from_cam, timestamps, depth_ts, tau)
     witness = odometry_steps(factors)
-    sparse = _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score, fixed,
-                               config, factors, shutter, witness)
+    sparse, filtered = _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train, pixels, depths,
+                                         score, fixed, config, factors, shutter, witness)
+    if config.filtered_tracks_everywhere:  # the other candidates without the observations the filter left out
+        train = filtered
     if factors is not None and len(factors) and config.shared_error_ratio > 0:
         modelled = shutter if sparse.readout_s is not None else None  # the shutter where the bundle modelled it
         sparse = _shared_error_candidate(sparse, world_from_cam, timestamps, depth_ts, intrinsics, registered, train,
@@ -190,9 +192,11 @@ def rolling_shutter(world_from_cam: np.ndarray, timestamps: np.ndarray, intrinsi
 
 
 def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train, pixels, depths, score, fixed,
-                      config: RefineConfig, factors=None, shutter=None, witness=None) -> RefineOutcome:  # noqa: ANN001
+                      config: RefineConfig, factors=None, shutter=None, witness=None
+                      ) -> tuple[RefineOutcome, Tracks]:  # noqa: ANN001
     """The sparse bundle adjustment (with the odometry ``factors`` when given), kept over the synchronized poses
-    unless a held-aside error rises by more than ``-min_gain``."""
+    unless a held-aside error rises by more than ``-min_gain``; and the tracks of ``train`` it kept (those left
+    after the observation filter)."""
     before = score(world_from_cam)
     focal = float(np.median(intrinsics[:, 0]))
     probe = ReadoutProbe(config.readout_probe_iterations, 0.5 * config.min_readout_shift_px, focal)
@@ -214,18 +218,19 @@ def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train,
     if result is None:  # a shutter too small to matter: the plain bundle adjustment, as before
         result = bundle_adjust(world_from_cam, intrinsics, train, pixels, depths, fixed=fixed, config=config.bundle,
                                pose_factors=factors)
+    filtered = train
     if config.outlier_px > 0:
-        result = _without_outliers(result, intrinsics, train, pixels, depths, fixed, config, factors, shutter)
+        result, filtered = _without_outliers(result, intrinsics, train, pixels, depths, fixed, config, factors, shutter)
     refined = result.world_from_cam
     if not np.isfinite(refined[registered]).all():
         log.warning("bundle adjustment produced non-finite poses; kept the synchronized ones")
-        return RefineOutcome(world_from_cam, "none", None, before, None, "bundle adjustment not finite")
+        return RefineOutcome(world_from_cam, "none", None, before, None, "bundle adjustment not finite"), filtered
     refined = interpolate_missing(refined, timestamps, registered)
     jump = largest_step_change(world_from_cam, refined, registered, config, witness)
     if jump is not None:
         log.warning("bundle adjustment moved %s; kept the synchronized poses", jump)
         return RefineOutcome(world_from_cam, "none", None, None, None, f"bundle adjustment moved {jump}",
-                             readout_estimate_s=result.readout_s)
+                             readout_estimate_s=result.readout_s), filtered
     after = score(refined, result.readout_s)  # each trajectory scored with its own model of the camera
     used = ~np.isnan(before) | ~np.isnan(after)
     keep = bool(used.any()) and bool(np.all(after[used] < before[used] * (1.0 - config.min_gain)))
@@ -245,23 +250,23 @@ def _sparse_candidate(world_from_cam, timestamps, intrinsics, registered, train,
         why += f" (rolling-shutter readout {1000 * result.readout_s:.1f} ms)"
     return RefineOutcome(refined if keep else world_from_cam, "bundle" if keep else "none", gain,
                          float(before[first]), float(after[first]), why, readout_s=result.readout_s if keep else None,
-                         readout_estimate_s=result.readout_s)
+                         readout_estimate_s=result.readout_s), filtered
 
 
 def _without_outliers(result: BundleResult, intrinsics: np.ndarray, train: Tracks, pixels, depths, fixed,  # noqa: ANN001
-                      config: RefineConfig, factors=None, shutter=None) -> BundleResult:  # noqa: ANN001
+                      config: RefineConfig, factors=None, shutter=None) -> tuple[BundleResult, Tracks]:  # noqa: ANN001
     """The bundle adjustment again, from ``result``'s poses, without the observations of ``train`` that it left
     farther from their points than ``config.outlier_px`` and ``config.outlier_median_ratio`` times the median
     (tracks left with one observation go too); ``result`` itself where there are none. The readout it estimated
-    (if any) is held."""
+    (if any) is held. Also returns the tracks it adjusted (``train`` where none were left out)."""
     error = result.pixel_error_px
     used = np.zeros(len(train), bool) if error is None else np.isfinite(error)
     if not used.any():
-        return result
+        return result, train
     threshold = max(config.outlier_px, config.outlier_median_ratio * float(np.median(error[used])))
     bad = used & (error > threshold)
     if not bad.any():
-        return result
+        return result, train
     kept = Tracks(train.frame[~bad], train.keypoint[~bad], train.track[~bad], train.num_tracks)
     kept = kept.select(kept.lengths() >= 2)
     seen = None
@@ -272,7 +277,7 @@ def _without_outliers(result: BundleResult, intrinsics: np.ndarray, train: Track
     log.info("bundle adjustment: %d of %d observations more than %.2f px from their points left out (%d of %d "
              "tracks kept), adjusted again in %.1f s", int(bad.sum()), int(used.sum()),
              threshold, kept.num_tracks, train.num_tracks, again.seconds)
-    return dataclasses.replace(again, readout_s=result.readout_s, seconds=result.seconds + again.seconds)
+    return dataclasses.replace(again, readout_s=result.readout_s, seconds=result.seconds + again.seconds), kept
 
 
 def _depth_timestamps(frames: list[dict[str, Any]]) -> np.ndarray:

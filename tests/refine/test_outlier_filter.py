@@ -4,11 +4,14 @@ without the observations they show to be wrong (``refine.outlier_px``)."""
 from __future__ import annotations
 
 import dataclasses
+from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from stages.refine import BundleConfig, bundle_adjust
 from stages.refine.config import RefineConfig
+from stages.refine import refine as refine_module
 from stages.refine.refine import _without_outliers
 
 from .test_bundle import ate_rmse, make_scene, perturb
@@ -57,8 +60,9 @@ def test_a_second_bundle_adjustment_without_them_is_more_accurate() -> None:
     start = perturb(scene.world_from_cam, seed=3, deg=(0.2, 0.4), cm=(0.5, 1.0))
     config = _config()
     first = bundle_adjust(start, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, config=config.bundle)
-    second = _without_outliers(first, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None, config)
+    second, kept = _without_outliers(first, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None, config)
     assert second is not first and second.num_observations < first.num_observations
+    assert len(kept) < len(scene.tracks) and second.num_observations <= len(kept)
     before, _ = ate_rmse(first.world_from_cam, scene.world_from_cam)
     after, _ = ate_rmse(second.world_from_cam, scene.world_from_cam)
     assert after < 0.9 * before, (before, after)
@@ -66,7 +70,8 @@ def test_a_second_bundle_adjustment_without_them_is_more_accurate() -> None:
     clean = make_scene(n=30, seed=4, pixel_noise=0.1)
     plain = bundle_adjust(clean.world_from_cam, clean.intrinsics, clean.tracks, clean.pixels, clean.depths,
                           config=config.bundle)
-    assert _without_outliers(plain, clean.intrinsics, clean.tracks, clean.pixels, clean.depths, None, config) is plain
+    again, kept = _without_outliers(plain, clean.intrinsics, clean.tracks, clean.pixels, clean.depths, None, config)
+    assert again is plain and kept is clean.tracks
 
 
 def test_the_threshold_follows_the_median_error() -> None:
@@ -77,7 +82,56 @@ def test_the_threshold_follows_the_median_error() -> None:
     result = bundle_adjust(scene.world_from_cam, scene.intrinsics, scene.tracks, scene.pixels, scene.depths,
                            config=config.bundle)
     assert _without_outliers(result, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None,
-                             config) is not result  # the pixels alone: most of the observations go
+                             config)[0] is not result  # the pixels alone: most of the observations go
     relative = dataclasses.replace(config, outlier_median_ratio=6.0)
     assert _without_outliers(result, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None,
-                             relative) is result
+                             relative)[0] is result
+
+
+def test_the_kept_tracks_make_a_better_start_for_the_other_candidates() -> None:
+    """What the shared-error and joint candidates get with ``refine.filtered_tracks_everywhere``: the tracks the
+    filter kept. A bundle adjustment of those from the synchronized (perturbed) poses, as those candidates start,
+    is more accurate than one of all the tracks."""
+    scene, _ = _scene_with_outliers()
+    start = perturb(scene.world_from_cam, seed=3, deg=(0.2, 0.4), cm=(0.5, 1.0))
+    config = _config()
+    first = bundle_adjust(start, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, config=config.bundle)
+    _, kept = _without_outliers(first, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None, config)
+    every = bundle_adjust(start, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, config=config.bundle)
+    filtered = bundle_adjust(start, scene.intrinsics, kept, scene.pixels, scene.depths, config=config.bundle)
+    assert ate_rmse(filtered.world_from_cam, scene.world_from_cam)[0] < 0.9 * ate_rmse(every.world_from_cam,
+                                                                                      scene.world_from_cam)[0]
+
+
+@pytest.mark.parametrize("everywhere", [True, False])
+def test_refine_sequence_hands_the_kept_tracks_to_the_joint_candidate(monkeypatch, everywhere: bool) -> None:
+    scene, _ = _scene_with_outliers()
+    t = scene.tracks
+    order = np.lexsort((t.frame, t.track))
+    frame, keypoint, track = t.frame[order], t.keypoint[order], t.track[order]
+    step = np.flatnonzero((track[1:] == track[:-1]) & (frame[1:] == frame[:-1] + 1))
+    pair_frames = np.stack([np.arange(len(scene.world_from_cam) - 1), np.arange(1, len(scene.world_from_cam))], 1)
+    pair_matches = [np.stack([keypoint[step[frame[step] == f]], keypoint[step[frame[step] == f] + 1]], 1)
+                    for f in pair_frames[:, 0]]
+    store = SimpleNamespace(offsets=scene.offsets, keypoints=scene.uv,
+                            points=np.stack([np.zeros_like(scene.z), np.zeros_like(scene.z), scene.z], 1))
+    seen = {}
+
+    def joint_candidate(sparse, world_from_cam, timestamps, intrinsics, registered, train, *rest):  # noqa: ANN001, ANN202
+        seen["train"] = train
+        return sparse
+
+    monkeypatch.setattr(refine_module, "_joint_candidate", joint_candidate)
+    config = dataclasses.replace(_config(), odometry_enabled=False, rolling_shutter=False,
+                                 filtered_tracks_everywhere=everywhere)
+    n = len(scene.world_from_cam)
+    start = perturb(scene.world_from_cam, seed=3, deg=(0.2, 0.4), cm=(0.5, 1.0))
+    refine_module.refine_sequence(store, np.arange(n) / 30.0, scene.intrinsics, start, np.ones(n, bool), pair_frames,
+                                  pair_matches, config, frames=[{} for _ in range(n)])
+    train = seen["train"]
+    tracks = refine_module.build_tracks(pair_frames, pair_matches)
+    held_out_share = 1.0 - len(train) / len(tracks)
+    if everywhere:  # the filter's share (lagging observations) on top of the held-aside tracks
+        assert held_out_share > config.holdout_fraction + 0.05, held_out_share
+    else:
+        assert held_out_share < config.holdout_fraction + 0.05, held_out_share
