@@ -191,6 +191,7 @@ class RefineConfig:
     # ... and at least this many times the median reprojection error of the observations (0: the pixels alone),
     # so that a sequence whose keypoints are all less precise does not lose most of them (low_texture: 46%)
     outlier_median_ratio: float = 4.0
+    outlier_iterations: int = 0  # LM iterations of that second bundle adjustment (0: the bundle's max_iterations)
     # The shared-error and the dense joint candidates adjust only the tracks the filter kept too (False: all of
     # them). On the suite and TUM: TUM 0.995 -> 0.934 cm, real_fast_motion 3.558 -> 3.493, the rest the same
     # within 0.5% (docs/refinement.md, "The other candidates without them").
@@ -242,3 +243,5 @@ class RefineConfig:
             raise ValueError(f"refine tracks_min_ratio must be >= 0, got {self.tracks_min_ratio}")
         if self.readout_probe_iterations < 0:
             raise ValueError(f"refine readout_probe_iterations must be >= 0, got {self.readout_probe_iterations}")
+        if self.outlier_iterations < 0:
+            raise ValueError(f"refine outlier_iterations must be >= 0, got {self.outlier_iterations}")

@@ -272,7 +272,10 @@ def _without_outliers(result: BundleResult, intrinsics: np.ndarray, train: Track
     seen = None
     if shutter is not None and result.readout_s is not None:
         seen = dataclasses.replace(shutter.with_readout(result.readout_s), estimate=False)
-    again = bundle_adjust(result.world_from_cam, intrinsics, kept, pixels, depths, fixed=fixed, config=config.bundle,
+    bundle = config.bundle
+    if config.outlier_iterations > 0:  # it starts near its optimum
+        bundle = dataclasses.replace(bundle, max_iterations=config.outlier_iterations)
+    again = bundle_adjust(result.world_from_cam, intrinsics, kept, pixels, depths, fixed=fixed, config=bundle,
                           pose_factors=factors, shutter=seen)
     log.info("bundle adjustment: %d of %d observations more than %.2f px from their points left out (%d of %d "
              "tracks kept), adjusted again in %.1f s", int(bad.sum()), int(used.sum()),

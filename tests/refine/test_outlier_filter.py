@@ -135,3 +135,18 @@ def test_refine_sequence_hands_the_kept_tracks_to_the_joint_candidate(monkeypatc
         assert held_out_share > config.holdout_fraction + 0.05, held_out_share
     else:
         assert held_out_share < config.holdout_fraction + 0.05, held_out_share
+
+
+def test_the_second_adjustment_can_take_fewer_iterations() -> None:
+    scene, _ = _scene_with_outliers()
+    start = perturb(scene.world_from_cam, seed=3, deg=(0.2, 0.4), cm=(0.5, 1.0))
+    config = _config()
+    first = bundle_adjust(start, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, config=config.bundle)
+    full, _ = _without_outliers(first, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None, config)
+    short, _ = _without_outliers(first, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None,
+                                 dataclasses.replace(config, outlier_iterations=2))
+    assert short.iterations <= 2 * short.num_windows < full.iterations
+    error_full, _ = ate_rmse(full.world_from_cam, scene.world_from_cam)
+    error_short, _ = ate_rmse(short.world_from_cam, scene.world_from_cam)
+    assert error_short < ate_rmse(first.world_from_cam, scene.world_from_cam)[0]  # still better than before it
+    assert error_short < 1.5 * error_full, (error_short, error_full)
