@@ -42,10 +42,18 @@ def _config() -> RefineConfig:
                         outlier_median_ratio=0.0)
 
 
-def test_reprojection_errors_single_out_the_wrong_observations() -> None:
+def _first_adjustment():
+    """The scene with lagging observations, its perturbed (synchronized) poses, the test's settings and the bundle
+    adjustment of every track from those poses."""
     scene, wrong = _scene_with_outliers()
     start = perturb(scene.world_from_cam, seed=3, deg=(0.2, 0.4), cm=(0.5, 1.0))
-    result = bundle_adjust(start, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, config=_config().bundle)
+    config = _config()
+    first = bundle_adjust(start, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, config=config.bundle)
+    return scene, wrong, start, config, first
+
+
+def test_reprojection_errors_single_out_the_wrong_observations() -> None:
+    scene, wrong, _, _, result = _first_adjustment()
     error = result.pixel_error_px
     assert error.shape == (len(scene.tracks),)
     moved = wrong[scene.offsets[scene.tracks.frame] + scene.tracks.keypoint]
@@ -56,10 +64,7 @@ def test_reprojection_errors_single_out_the_wrong_observations() -> None:
 
 
 def test_a_second_bundle_adjustment_without_them_is_more_accurate() -> None:
-    scene, _ = _scene_with_outliers()
-    start = perturb(scene.world_from_cam, seed=3, deg=(0.2, 0.4), cm=(0.5, 1.0))
-    config = _config()
-    first = bundle_adjust(start, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, config=config.bundle)
+    scene, _, _, config, first = _first_adjustment()
     second, kept = _without_outliers(first, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None, config)
     assert second is not first and second.num_observations < first.num_observations
     assert len(kept) < len(scene.tracks) and second.num_observations <= len(kept)
@@ -92,12 +97,8 @@ def test_the_kept_tracks_make_a_better_start_for_the_other_candidates() -> None:
     """What the shared-error and joint candidates get with ``refine.filtered_tracks_everywhere``: the tracks the
     filter kept. A bundle adjustment of those from the synchronized (perturbed) poses, as those candidates start,
     is more accurate than one of all the tracks."""
-    scene, _ = _scene_with_outliers()
-    start = perturb(scene.world_from_cam, seed=3, deg=(0.2, 0.4), cm=(0.5, 1.0))
-    config = _config()
-    first = bundle_adjust(start, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, config=config.bundle)
-    _, kept = _without_outliers(first, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None, config)
-    every = bundle_adjust(start, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, config=config.bundle)
+    scene, _, start, config, every = _first_adjustment()  # every track, from the perturbed poses
+    _, kept = _without_outliers(every, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None, config)
     filtered = bundle_adjust(start, scene.intrinsics, kept, scene.pixels, scene.depths, config=config.bundle)
     assert ate_rmse(filtered.world_from_cam, scene.world_from_cam)[0] < 0.9 * ate_rmse(every.world_from_cam,
                                                                                       scene.world_from_cam)[0]
@@ -138,10 +139,7 @@ def test_refine_sequence_hands_the_kept_tracks_to_the_joint_candidate(monkeypatc
 
 
 def test_the_second_adjustment_can_take_fewer_iterations() -> None:
-    scene, _ = _scene_with_outliers()
-    start = perturb(scene.world_from_cam, seed=3, deg=(0.2, 0.4), cm=(0.5, 1.0))
-    config = _config()
-    first = bundle_adjust(start, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, config=config.bundle)
+    scene, _, _, config, first = _first_adjustment()
     full, _ = _without_outliers(first, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None, config)
     short, _ = _without_outliers(first, scene.intrinsics, scene.tracks, scene.pixels, scene.depths, None,
                                  dataclasses.replace(config, outlier_iterations=2))
