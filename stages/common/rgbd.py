@@ -125,12 +125,31 @@ def depth_grid(depth: np.ndarray, samples: int) -> tuple[np.ndarray, np.ndarray]
     return pixels[ok], z[ok]
 
 
+def depth_edges(depth: np.ndarray, max_relative_jump: float = 0.05) -> np.ndarray:
+    """[H x W] bool: pixels next to a depth discontinuity (a step between 4-neighbours of more than
+    ``max_relative_jump`` of the larger depth plus 1 cm) or missing depth. A slanted surface has no edges.
+
+    depth: [H x W] metres (0 = invalid)"""
+    d = depth.astype(np.float32)
+    edges = d <= 0
+    dx = np.abs(np.diff(d, axis=1)) > max_relative_jump * np.maximum(d[:, 1:], d[:, :-1]) + 0.01
+    dy = np.abs(np.diff(d, axis=0)) > max_relative_jump * np.maximum(d[1:], d[:-1]) + 0.01
+    edges[:, 1:] |= dx
+    edges[:, :-1] |= dx
+    edges[1:] |= dy
+    edges[:-1] |= dy
+    return edges
+
+
 def sample_depth(depth: np.ndarray, pixels: np.ndarray, max_relative_jump: float = 0.05,
-                 min_depth: float = 0.1, max_depth: float = 10.0) -> np.ndarray:
+                 min_depth: float = 0.1, max_depth: float = 10.0, edge_radius: int = 1) -> np.ndarray:
     """Depth at the nearest pixel of each position, 0 where invalid or on a depth edge.
 
     A position is on an edge when its 3x3 neighbourhood has a missing value or spans more than
-    ``max_relative_jump`` of its depth (plus 1 cm): lifting there mixes foreground and background.
+    ``max_relative_jump`` of its depth (plus 1 cm): lifting there mixes foreground and background. With
+    ``edge_radius`` > 1 it is also on an edge when a :func:`depth_edges` pixel lies within that many pixels
+    (a square window): a keypoint whose image patch straddles an occluding contour moves neither with the
+    foreground nor with the background.
 
     depth: [H x W] metres, pixels: [K x 2] (x, y) in the depth image -> [K] metres
     """
@@ -146,4 +165,8 @@ def sample_depth(depth: np.ndarray, pixels: np.ndarray, max_relative_jump: float
             lo = np.minimum(lo, nz)
             hi = np.maximum(hi, nz)
     ok = (z > min_depth) & (z < max_depth) & (lo > 0) & (hi - lo <= max_relative_jump * z + 0.01)
+    if edge_radius > 1:
+        size = 2 * edge_radius + 1
+        near = cv2.dilate(depth_edges(depth, max_relative_jump).astype(np.uint8), np.ones((size, size), np.uint8))
+        ok &= near[rows, cols] == 0
     return np.where(ok, z, 0.0)

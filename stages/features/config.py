@@ -21,6 +21,8 @@ class FeatureConfig:
     contrast threshold (halving from ``contrast_threshold``, at most ``threshold_steps`` times) until
     at least min keypoints are lifted, so texture-poor frames still get a usable number.
     max_depth_jump: relative depth spread in a 3x3 window above which a keypoint sits on a depth edge.
+    edge_radius_px: a keypoint within this many pixels of a depth edge (a step of more than max_depth_jump
+    between neighbouring pixels, or missing depth) is not lifted; 1 = the 3x3 test alone.
     resolution: (height, width) the learned backbone runs at (None = the image size).
     vocabulary_words: size of the per-sequence visual vocabulary of the retrieval descriptor.
     """
@@ -34,6 +36,7 @@ class FeatureConfig:
     min_depth_m: float = 0.1
     max_depth_m: float = 10.0
     max_depth_jump: float = 0.05
+    edge_radius_px: int = 1
     checkpoint: str | None = None
     resolution: tuple[int, int] | None = (240, 320)
     batch_size: int = 4
@@ -46,5 +49,7 @@ class FeatureConfig:
             raise ValueError(f"features backend must be 'rootsift' or 'syncmatch', got {self.backend!r}")
         if not 0 < self.min_keypoints <= self.max_keypoints:
             raise ValueError(f"need 0 < min_keypoints <= max_keypoints, got {self.min_keypoints}, {self.max_keypoints}")
+        if self.edge_radius_px < 1:
+            raise ValueError(f"features edge_radius_px must be at least 1, got {self.edge_radius_px}")
         if self.resolution is not None:
             self.resolution = tuple(int(v) for v in self.resolution)  # type: ignore[assignment]

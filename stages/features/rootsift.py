@@ -68,7 +68,8 @@ def _lifted(found: _Detections, depth: np.ndarray, camera: Camera, config: Featu
     if not len(found.order):
         return (np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32), np.zeros((0, 128), np.float32), 0,
                 threshold)
-    z = sample_depth(depth, found.pixels, config.max_depth_jump, config.min_depth_m, config.max_depth_m)
+    z = sample_depth(depth, found.pixels, config.max_depth_jump, config.min_depth_m, config.max_depth_m,
+                     config.edge_radius_px)
     keep = found.order[z[found.order] > 0][: config.max_keypoints]
     undistorted = camera.undistort_pixels(found.pixels[keep])
     return (undistorted.astype(np.float32), camera.lift(undistorted, z[keep]).astype(np.float32),

@@ -129,3 +129,53 @@ def test_a_frame_without_valid_depth_gets_no_keypoints(easy_frames, tmp_path: Pa
                                                 [[str(empty)]])
     out = extract_sequence(table, tmp_path / "store", FeatureConfig())
     assert out[0]["num_keypoints"] == 0 and out[0]["num_detected"] > 0 and row["index"] == 0
+
+
+def _step_depth() -> np.ndarray:
+    """[60 x 80] a slanted background (2.0 m rising to 2.4 m left to right) with a box at 1.2 m in columns 40+."""
+    depth = np.tile(np.linspace(2.0, 2.4, 80, dtype=np.float32), (60, 1))
+    depth[:, 40:] = 1.2
+    return depth
+
+
+def test_depth_edges_mark_steps_and_holes_not_slopes() -> None:
+    from stages.common.rgbd import depth_edges
+
+    depth = _step_depth()
+    depth[10, 10] = 0.0
+    edges = depth_edges(depth)
+    assert edges[:, 39:41].all() and not edges[:, 42:].any()  # both sides of the step, nothing on the box
+    assert edges[10, 10] and edges[9, 10] and edges[10, 11]  # the hole and its neighbours
+    assert edges[30:, :38].sum() == 0  # the slope (0.5% a pixel) has none
+
+
+def test_edge_radius_leaves_out_keypoints_near_an_occluding_contour() -> None:
+    depth = _step_depth()
+    pixels = np.array([[x, 30.0] for x in range(30, 50)])
+    near3 = sample_depth(depth, pixels, edge_radius=3) == 0
+    near1 = sample_depth(depth, pixels, edge_radius=1) == 0
+    columns = pixels[:, 0]
+    # the edge pixels are columns 39 and 40: radius 3 leaves out 36-43, the 3x3 test those two
+    np.testing.assert_array_equal(columns[near3], np.arange(36, 44))
+    np.testing.assert_array_equal(columns[near1], np.arange(39, 41))
+    # far from the step, on the slope, the depth is the pixel's own with either radius
+    far = (columns < 36) | (columns > 43)
+    np.testing.assert_array_equal(sample_depth(depth, pixels, edge_radius=3)[far], depth[30, columns[far].astype(int)])
+
+
+def test_edge_radius_setting_is_validated_and_reaches_the_keypoints(easy_frames) -> None:
+    from stages.common.rgbd import depth_edges
+
+    with pytest.raises(ValueError, match="edge_radius_px"):
+        FeatureConfig(edge_radius_px=0)
+    row = easy_frames.slice(0, 1).to_pylist()[0]
+    grey, depth = cv2.imread(row["rgb_path"], cv2.IMREAD_GRAYSCALE), load_depth(row)
+    cam = Camera.from_row(row)
+    edges = cv2.dilate(depth_edges(depth).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    counts = {}
+    for radius in (1, 3):
+        kp = detect_lifted(grey, depth, cam, FeatureConfig(min_keypoints=300, edge_radius_px=radius))[0]
+        on_edge = edges[np.rint(kp[:, 1]).astype(int), np.rint(kp[:, 0]).astype(int)]
+        counts[radius] = (len(kp), int(on_edge.sum()))
+    assert counts[1][1] > 0 and counts[3][1] == 0  # the scene has contours; radius 3 keeps none near them
+    assert counts[3][0] >= 300
