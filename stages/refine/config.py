@@ -120,7 +120,10 @@ class OdometryConfig:
     # accuracy benchmark's 17 synthetic sequences and the TUM sample (docs/refinement.md, "Both odometry terms").
     gaps: tuple[int, ...] = (1, 2, 4)  # odometry between registered frames this many registered frames apart
     method: str = "both"  # one of ODOMETRY_METHODS (stages.refine.odometry's docstring)
-    iterations_per_level: tuple[int, ...] = (10, 5, 3)  # coarse to fine; it starts from the synchronized poses
+    # Coarse to fine, from the synchronized poses, whose steps can be a few % short: with 10 and 5 at the two
+    # coarse levels the hybrid term stopped short (docs/refinement.md, "The odometry's coarse iterations and
+    # resolution"); the finest level costs most and gains nothing from more.
+    iterations_per_level: tuple[int, ...] = (20, 10, 3)
     max_depth_diff_m: float = 0.07  # correspondence threshold of the depth term
     min_depth_m: float = 0.2
     max_depth_m: float = 4.0
