@@ -122,7 +122,7 @@ class OdometryConfig:
     method: str = "both"  # one of ODOMETRY_METHODS (stages.refine.odometry's docstring)
     # Coarse to fine, from the synchronized poses, whose steps can be a few % short: with 10 and 5 at the two
     # coarse levels the hybrid term stopped short (docs/refinement.md, "The odometry's coarse iterations and
-    # resolution"); the finest level costs most and gains nothing from more.
+    # resolution"); more at the finest level, which costs most, gained little ([20, 10, 5]: -2.0% against -1.8%).
     iterations_per_level: tuple[int, ...] = (20, 10, 3)
     max_depth_diff_m: float = 0.07  # correspondence threshold of the depth term
     min_depth_m: float = 0.2
