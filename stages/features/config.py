@@ -23,6 +23,10 @@ class FeatureConfig:
     max_depth_jump: relative depth spread in a 3x3 window above which a keypoint sits on a depth edge.
     edge_radius_px: a keypoint within this many pixels of a depth edge (a step of more than max_depth_jump
     between neighbouring pixels, or missing depth) is not lifted; 1 = the 3x3 test alone.
+    precise_upscale: OpenCV's SIFT doubles the image for its first octave with a resize that maps pixel x to
+    2x + 0.5 and reports positions / 2, so every keypoint sits 0.25 px right of and below where it was found
+    (measured: detections on an image and its mirror differ by 2 x 0.25 px); true asks OpenCV for the
+    doubling that maps x to 2x (``enable_precise_upscale``), which removes the shift.
     resolution: (height, width) the learned backbone runs at (None = the image size).
     vocabulary_words: size of the per-sequence visual vocabulary of the retrieval descriptor.
     """
@@ -37,6 +41,7 @@ class FeatureConfig:
     max_depth_m: float = 10.0
     max_depth_jump: float = 0.05
     edge_radius_px: int = 1
+    precise_upscale: bool = False
     checkpoint: str | None = None
     resolution: tuple[int, int] | None = (240, 320)
     batch_size: int = 4

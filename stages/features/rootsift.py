@@ -49,7 +49,8 @@ class _Detections:
 def _sift(grey: np.ndarray, threshold: float, config: FeatureConfig) -> _Detections:
     # Detect more than we keep: depth lifting and the edge test remove some.
     sift = cv2.SIFT_create(nfeatures=2 * config.max_keypoints, nOctaveLayers=SIFT_OCTAVE_LAYERS,
-                           contrastThreshold=threshold, edgeThreshold=config.edge_threshold)
+                           contrastThreshold=threshold, edgeThreshold=config.edge_threshold,
+                           enable_precise_upscale=config.precise_upscale)
     kps, desc = sift.detectAndCompute(grey, None)
     if not kps:
         return _Detections(np.zeros((0, 2)), np.zeros(0, np.float32), np.zeros((0, 128), np.float32),

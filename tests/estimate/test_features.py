@@ -179,3 +179,25 @@ def test_edge_radius_setting_is_validated_and_reaches_the_keypoints(easy_frames)
         counts[radius] = (len(kp), int(on_edge.sum()))
     assert counts[1][1] > 0 and counts[3][1] == 0  # the scene has contours; radius 3 keeps none near them
     assert counts[3][0] >= 300
+
+
+def _mirror_shift(config: FeatureConfig) -> float:
+    """Half the median x difference between SIFT detections on an image and (mirrored back) on its mirror: a
+    detector whose positions are unbiased gives 0."""
+    from scipy.spatial import cKDTree
+
+    grey = _texture_poor(32.0)
+    width = grey.shape[1]
+    found = _sift(grey, 0.01, config).pixels
+    mirrored = _sift(np.ascontiguousarray(grey[:, ::-1]), 0.01, config).pixels
+    back = np.c_[width - 1 - mirrored[:, 0], mirrored[:, 1]]
+    dist, index = cKDTree(back).query(found)
+    near = dist < 0.8
+    assert near.sum() > 100
+    return float(np.median(found[near, 0] - back[index[near], 0]) / 2)
+
+
+def test_precise_upscale_removes_opencvs_quarter_pixel_shift() -> None:
+    cv2.setNumThreads(1)
+    assert abs(_mirror_shift(FeatureConfig(precise_upscale=True))) < 0.02
+    assert _mirror_shift(FeatureConfig()) > 0.2  # OpenCV's default doubling: +0.25 px
